@@ -1,0 +1,3 @@
+from imupipe.cli.app import main
+
+main()

@@ -1,0 +1,1 @@
+"""The ``imupipe`` command line (Typer): one module per command."""

@@ -1,0 +1,70 @@
+"""What every command shares: error reporting, exit codes, graph loading."""
+
+from __future__ import annotations
+
+import logging
+import sys
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import TypeVar
+
+import typer
+
+from imupipe.errors import GraphError, ImupipeError
+from imupipe.pipeline.build import BuiltGraph, build_graph
+from imupipe.pipeline.graph import load_graph
+
+T = TypeVar("T")
+
+
+class State:
+    debug = False
+
+
+def err(message: str) -> None:
+    """One diagnostic line on stderr."""
+    typer.echo(message, err=True)
+
+
+def setup_logging(debug: bool) -> None:
+    State.debug = debug
+    logging.basicConfig(
+        level=logging.DEBUG if debug else logging.WARNING,
+        format="imupipe: %(levelname)s: %(message)s"
+        if not debug
+        else "imupipe: %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+        force=True,
+    )
+    logging.getLogger("imupipe").setLevel(logging.DEBUG if debug else logging.INFO)
+
+
+def guarded(fn: Callable[[], T]) -> T:
+    """Run ``fn``; turn imupipe errors into one clear stderr line and the right exit code."""
+    try:
+        return fn()
+    except GraphError as exc:
+        for d in exc.diagnostics:
+            err(str(d))
+        n = len(exc.diagnostics)
+        err(f"imupipe: {n} problem{'s' if n != 1 else ''} found; nothing was run")
+        raise typer.Exit(exc.exit_code) from None
+    except ImupipeError as exc:
+        if State.debug:
+            traceback.print_exc()
+        err(f"imupipe: error: {exc}")
+        raise typer.Exit(exc.exit_code) from None
+    except KeyboardInterrupt:
+        err("imupipe: interrupted")
+        raise typer.Exit(130) from None
+    except OSError as exc:
+        if State.debug:
+            traceback.print_exc()
+        where = f": {exc.filename}" if exc.filename else ""
+        err(f"imupipe: error: {exc.strerror or exc}{where}")
+        raise typer.Exit(1) from None
+
+
+def load_and_build(graph: Path, overrides: list[str] | None) -> BuiltGraph:
+    return build_graph(load_graph(graph, overrides))

@@ -1,0 +1,1 @@
+"""The engine: schemas, batches, graph loading and checks, and the executor."""

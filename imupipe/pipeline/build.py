@@ -1,0 +1,373 @@
+"""From a parsed graph to runnable nodes, with every check done up front.
+
+``build_graph`` resolves plugins, validates parameters against each plugin's
+schema (with presets filled in), checks inputs, cycles and dead ends,
+instantiates the plugins and negotiates the stream schema along every edge.
+All problems are collected and raised together as one :class:`GraphError`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from imupipe.errors import Diagnostic, GraphError, ImupipeError, SchemaMismatch
+from imupipe.pipeline.graph import GraphSpec, NodeSpec, _did_you_mean
+from imupipe.pipeline.plugin import NodeContext, Plugin, Sink, Source, Stage
+from imupipe.pipeline.schema import Schema
+from imupipe.registry import Registry, load_registry
+
+
+class ParamError(ImupipeError):
+    """Raised by a plugin for a bad parameter value; ``param`` locates it in the file."""
+
+    exit_code = 2
+
+    def __init__(self, param: str, message: str):
+        super().__init__(message)
+        self.param = param
+
+
+@dataclass
+class BuiltGraph:
+    spec: GraphSpec
+    nodes: dict[str, Plugin]
+    schemas: dict[str, Schema]
+    order: list[str]
+    children: dict[str, list[str]] = field(default_factory=dict)
+
+    def sources(self) -> dict[str, Source]:
+        return {i: n for i, n in self.nodes.items() if isinstance(n, Source)}
+
+    def sinks(self) -> dict[str, Sink]:
+        return {i: n for i, n in self.nodes.items() if isinstance(n, Sink)}
+
+    def close_all(self) -> None:
+        for node in self.nodes.values():
+            node.close()
+
+
+def build_graph(spec: GraphSpec, registry: Registry | None = None) -> BuiltGraph:
+    registry = registry or load_registry()
+    problems: list[Diagnostic] = []
+    params: dict[str, Any] = {}
+    classes: dict[str, type[Plugin]] = {}
+
+    for n in spec.nodes.values():
+        cls = _resolve_plugin(spec, registry, n, problems)
+        if cls is None:
+            continue
+        classes[n.id] = cls
+        validated = _validate_params(spec, registry, n, cls, problems)
+        if validated is not None:
+            params[n.id] = validated
+
+    edges_ok = _check_inputs(spec, classes, problems)
+    cyclic = _check_cycles(spec, problems)
+    _check_reaches_sink(spec, problems)
+
+    nodes: dict[str, Plugin] = {}
+    for node_id, cls in classes.items():
+        if node_id not in params:
+            continue
+        n = spec.nodes[node_id]
+        ctx = NodeContext(
+            node_id=node_id,
+            graph_file=Path(spec.file),
+            base_dir=spec.base_dir,
+            inputs=tuple(n.input_ids),
+        )
+        try:
+            nodes[node_id] = cls(params[node_id], ctx)
+        except (ImupipeError, ValueError, OSError) as exc:
+            problems.append(_node_diag(spec, n, exc))
+
+    order = _topological_order(spec, cyclic)
+    schemas = _negotiate(spec, nodes, order, edges_ok, problems)
+    _check_overwrites(spec, nodes, problems)
+
+    if problems:
+        for node in nodes.values():
+            node.close()
+        raise GraphError(_dedupe(sorted(problems, key=lambda d: (d.line, d.column))))
+    children: dict[str, list[str]] = {i: [] for i in spec.nodes}
+    for n in spec.nodes.values():
+        for up in n.input_ids:
+            children[up].append(n.id)
+    return BuiltGraph(spec, nodes, schemas, order, children)
+
+
+def _dedupe(items: list[Diagnostic]) -> list[Diagnostic]:
+    seen, out = set(), []
+    for d in items:
+        if d not in seen:
+            seen.add(d)
+            out.append(d)
+    return out
+
+
+def _label(n: NodeSpec) -> str:
+    return f"{n.kind} '{n.id}'"
+
+
+def _resolve_plugin(
+    spec: GraphSpec, registry: Registry, n: NodeSpec, problems: list[Diagnostic]
+) -> type[Plugin] | None:
+    if n.plugin is None:
+        return None
+    info = registry.get(n.kind, n.plugin)
+    if info is not None:
+        return info.cls
+    elsewhere = [p.kind for p in registry.find(n.plugin)]
+    if elsewhere:
+        hint = f" ('{n.plugin}' is a {' and a '.join(elsewhere)} plugin, not a {n.kind})"
+    else:
+        hint = _did_you_mean(n.plugin, registry.names(n.kind))
+        if not hint:
+            hint = f" (known {n.kind}s: {', '.join(registry.names(n.kind))})"
+    problems.append(
+        spec.diag(n.plugin_pos, f"{_label(n)}: unknown {n.kind} plugin '{n.plugin}'{hint}")
+    )
+    return None
+
+
+def _validate_params(
+    spec: GraphSpec, registry: Registry, n: NodeSpec, cls: type[Plugin], problems: list[Diagnostic]
+) -> Any | None:
+    raw = dict(n.params)
+    fields = cls.Params.model_fields
+    preset_name = raw.get("preset")
+    if preset_name is not None and "preset" in fields:
+        section = registry.preset(str(preset_name), cls.name)
+        if section is None:
+            hint = _did_you_mean(str(preset_name), sorted(registry.presets))
+            problems.append(
+                spec.diag(
+                    n.where(("preset",)), f"{_label(n)}: unknown preset '{preset_name}'{hint}"
+                )
+            )
+            return None
+        raw = {**section, **raw}
+    context = {"base_dir": spec.base_dir, "cwd_keys": n.overridden}
+    try:
+        return cls.Params.model_validate(raw, context=context)
+    except ValidationError as exc:
+        for err in exc.errors():
+            problems.append(_param_diag(spec, n, cls, err))
+        return None
+
+
+def _param_diag(spec: GraphSpec, n: NodeSpec, cls: type[Plugin], err: dict) -> Diagnostic:
+    loc = tuple(err["loc"])
+    dotted = ".".join(str(p) for p in loc)
+    kind = err["type"]
+    where = f"{_label(n)} (plugin '{cls.name}')"
+    if kind == "missing":
+        return spec.diag(n.pos, f"{where}: missing required parameter '{dotted}'")
+    if kind == "extra_forbidden":
+        options = list(cls.Params.model_fields) if len(loc) == 1 else []
+        hint = _did_you_mean(str(loc[-1]), options)
+        if not hint and options:
+            hint = f" (parameters: {', '.join(options)})"
+        return spec.diag(n.where(loc, key=True), f"{where}: unknown parameter '{dotted}'{hint}")
+    got = err.get("input")
+    got_text = f" (got {got!r})" if not isinstance(got, dict | list) else ""
+    return spec.diag(n.where(loc), f"{where}: parameter '{dotted}': {err['msg']}{got_text}")
+
+
+def _node_diag(spec: GraphSpec, n: NodeSpec, exc: BaseException) -> Diagnostic:
+    param = getattr(exc, "param", None)
+    pos = n.where((param,)) if param else n.pos
+    text = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+    if isinstance(exc, OSError) and exc.filename:
+        text = f"{text}: {exc.filename}"
+    return spec.diag(pos, f"{_label(n)}: {text}")
+
+
+def _check_inputs(
+    spec: GraphSpec, classes: dict[str, type[Plugin]], problems: list[Diagnostic]
+) -> bool:
+    ok = True
+    ids = list(spec.nodes)
+    for n in spec.nodes.values():
+        if n.kind == "source":
+            if n.inputs:
+                problems.append(spec.diag(n.inputs_pos, f"{_label(n)}: a source takes no inputs"))
+                ok = False
+            continue
+        if not n.inputs:
+            problems.append(
+                spec.diag(n.pos, f"{_label(n)}: missing 'inputs' (which nodes feed it)")
+            )
+            ok = False
+            continue
+        cls = classes.get(n.id)
+        limit = getattr(cls, "max_inputs", 1) if cls else None
+        if n.kind == "stage" and cls is not None:
+            limit = getattr(cls, "max_inputs", 1)
+        if limit is not None and len(n.inputs) > limit:
+            problems.append(
+                spec.diag(
+                    n.inputs_pos,
+                    f"{_label(n)}: takes {limit} input{'s' if limit > 1 else ''}, "
+                    f"got {len(n.inputs)}",
+                )
+            )
+            ok = False
+        seen = set()
+        for up, pos in n.inputs:
+            if up in seen:
+                problems.append(spec.diag(pos, f"{_label(n)}: input '{up}' is listed twice"))
+                ok = False
+            seen.add(up)
+            target = spec.nodes.get(up)
+            if target is None:
+                problems.append(
+                    spec.diag(pos, f"{_label(n)}: unknown input '{up}'{_did_you_mean(up, ids)}")
+                )
+                ok = False
+            elif target.kind == "sink":
+                problems.append(
+                    spec.diag(pos, f"{_label(n)}: input '{up}' is a sink, which has no output")
+                )
+                ok = False
+    return ok
+
+
+def _check_cycles(spec: GraphSpec, problems: list[Diagnostic]) -> set[str]:
+    """Report each cycle once; return the ids of nodes on a cycle."""
+    state: dict[str, int] = {}  # 1 = on the stack, 2 = done
+    on_cycle: set[str] = set()
+    stack: list[str] = []
+
+    def visit(node_id: str) -> None:
+        state[node_id] = 1
+        stack.append(node_id)
+        for up, pos in spec.nodes[node_id].inputs:
+            if up not in spec.nodes or spec.nodes[up].kind == "sink":
+                continue
+            if state.get(up) == 1:
+                loop = stack[stack.index(up) :]
+                on_cycle.update(loop)
+                path = " -> ".join([*reversed(loop), up])
+                problems.append(spec.diag(pos, f"{_label(spec.nodes[node_id])}: cycle {path}"))
+            elif up not in state:
+                visit(up)
+        stack.pop()
+        state[node_id] = 2
+
+    for node_id in spec.nodes:
+        if node_id not in state:
+            visit(node_id)
+    return on_cycle
+
+
+def _check_reaches_sink(spec: GraphSpec, problems: list[Diagnostic]) -> None:
+    reached: set[str] = set()
+    frontier = [n.id for n in spec.of_kind("sink")]
+    while frontier:
+        node_id = frontier.pop()
+        if node_id in reached:
+            continue
+        reached.add(node_id)
+        frontier += [up for up in spec.nodes[node_id].input_ids if up in spec.nodes]
+    for n in spec.nodes.values():
+        if n.id not in reached:
+            problems.append(
+                spec.diag(n.pos, f"{_label(n)}: reaches no sink (nothing consumes its output)")
+            )
+
+
+def _topological_order(spec: GraphSpec, cyclic: set[str]) -> list[str]:
+    order: list[str] = []
+    done: set[str] = set()
+
+    def visit(node_id: str) -> None:
+        if node_id in done or node_id in cyclic:
+            return
+        done.add(node_id)
+        for up in spec.nodes[node_id].input_ids:
+            if up in spec.nodes:
+                visit(up)
+        order.append(node_id)
+
+    for node_id in spec.nodes:
+        visit(node_id)
+    return order
+
+
+def _negotiate(
+    spec: GraphSpec,
+    nodes: dict[str, Plugin],
+    order: list[str],
+    edges_ok: bool,
+    problems: list[Diagnostic],
+) -> dict[str, Schema]:
+    schemas: dict[str, Schema] = {}
+    for node_id in order:
+        node = nodes.get(node_id)
+        n = spec.nodes[node_id]
+        if node is None:
+            continue
+        if isinstance(node, Source):
+            try:
+                schemas[node_id] = node.schema()
+            except (ImupipeError, ValueError, OSError) as exc:
+                problems.append(_node_diag(spec, n, exc))
+            continue
+        ups = [(u, p) for u, p in n.inputs if u in schemas]
+        if len(ups) != len(n.inputs):
+            continue  # an upstream failed; it has been reported there
+        try:
+            if isinstance(node, Stage):
+                ((up, _),) = ups
+                schemas[node_id] = node.negotiate(schemas[up])
+            elif isinstance(node, Sink):
+                node.accept({u: schemas[u] for u, _ in ups})
+        except SchemaMismatch as exc:
+            pos = n.inputs[0][1] if len(ups) == 1 else n.inputs_pos
+            up_names = ", ".join(f"'{u}'" for u, _ in ups)
+            message = str(exc).replace("its input", f"its input {up_names}")
+            if exc.param:
+                pos = n.where((exc.param,))
+            problems.append(spec.diag(pos, f"{_label(n)}: {message}"))
+        except (ImupipeError, ValueError, OSError) as exc:
+            problems.append(_node_diag(spec, n, exc))
+    return schemas
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        if a.exists() and b.exists():
+            return a.samefile(b)
+    except OSError:
+        pass
+    return a.resolve() == b.resolve()
+
+
+def _check_overwrites(
+    spec: GraphSpec, nodes: dict[str, Plugin], problems: list[Diagnostic]
+) -> None:
+    inputs = [
+        (node_id, path)
+        for node_id, node in nodes.items()
+        if isinstance(node, Source)
+        for path in node.input_paths()
+    ]
+    for node_id, node in nodes.items():
+        if not isinstance(node, Sink):
+            continue
+        for out in node.output_paths():
+            for src_id, path in inputs:
+                if _same_file(out, path):
+                    n = spec.nodes[node_id]
+                    problems.append(
+                        spec.diag(
+                            n.where(("path",)),
+                            f"{_label(n)}: refusing to overwrite {path}, "
+                            f"which source '{src_id}' reads",
+                        )
+                    )

@@ -1,0 +1,156 @@
+"""Runs a built graph: batches flow from sources through stages to sinks.
+
+Push model, single thread. Sources are pulled round-robin, one batch at a time;
+each batch is pushed depth-first to the node's children. End of stream travels
+along the same edges: a node finishes (``Stage.finish``) once every one of its
+inputs has ended, and passes the end on. Whatever happens (a node error,
+Ctrl-C), every sink is closed, so outputs are flushed and finalised, and every
+source is closed.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+from imupipe.errors import ImupipeError, Interrupted, NodeError
+from imupipe.pipeline.batch import Batch
+from imupipe.pipeline.build import BuiltGraph
+from imupipe.pipeline.plugin import Sink, Stage
+from imupipe.pipeline.progress import Progress
+
+DEFAULT_BATCH_SIZE = 4096
+log = logging.getLogger("imupipe.run")
+
+
+@dataclass
+class RunReport:
+    samples: int = 0
+    seconds: float = 0.0
+    node_stats: dict[str, dict[str, Any]] = field(default_factory=dict)
+    interrupted: bool = False
+
+
+class Executor:
+    def __init__(
+        self,
+        graph: BuiltGraph,
+        *,
+        batch_size: int = DEFAULT_BATCH_SIZE,
+        progress: Progress | None = None,
+    ):
+        if batch_size < 1:
+            raise ValueError("batch size must be at least 1")
+        self.graph = graph
+        self.batch_size = batch_size
+        self.progress = progress
+        self._pending = {node_id: len(graph.spec.nodes[node_id].inputs) for node_id in graph.nodes}
+
+    def run(self) -> RunReport:
+        report = RunReport()
+        start = time.perf_counter()
+        opened: list[str] = []
+        error: BaseException | None = None
+        try:
+            for node_id, sink in self.graph.sinks().items():
+                self._call(node_id, sink.open)
+                opened.append(node_id)
+            report.samples = self._pump()
+        except KeyboardInterrupt:
+            report.interrupted = True
+        except BaseException as exc:
+            error = exc
+        finally:
+            close_error = self._close(opened)
+            if self.progress is not None:
+                self.progress.close()
+            report.seconds = time.perf_counter() - start
+            report.node_stats = {i: s for i, n in self.graph.nodes.items() if (s := n.stats())}
+        if error is not None:
+            raise error
+        if close_error is not None:
+            raise close_error
+        if report.interrupted:
+            raise Interrupted("interrupted; every sink was flushed and closed")
+        return report
+
+    def _pump(self) -> int:
+        streams: dict[str, Iterator[Batch]] = {
+            node_id: iter(self._call(node_id, src.batches, self.batch_size))
+            for node_id, src in self.graph.sources().items()
+        }
+        total = 0
+        while streams:
+            for node_id in list(streams):
+                try:
+                    batch = self._call(node_id, next, streams[node_id])
+                except StopIteration:
+                    del streams[node_id]
+                    self._end(node_id)
+                    continue
+                if len(batch):
+                    total += len(batch)
+                    if self.progress is not None:
+                        self.progress.advance(len(batch))
+                    self._push(node_id, batch)
+        return total
+
+    def _push(self, from_id: str, batch: Batch) -> None:
+        for child_id in self.graph.children[from_id]:
+            node = self.graph.nodes[child_id]
+            if isinstance(node, Stage):
+                out = self._call(child_id, node.process, batch)
+                if out is not None and len(out):
+                    self._push(child_id, out)
+            elif isinstance(node, Sink):
+                self._call(child_id, node.write, batch, from_id)
+
+    def _end(self, from_id: str) -> None:
+        for child_id in self.graph.children[from_id]:
+            self._pending[child_id] -= 1
+            if self._pending[child_id] > 0:
+                continue
+            node = self.graph.nodes[child_id]
+            if isinstance(node, Stage):
+                out = self._call(child_id, node.finish)
+                if out is not None and len(out):
+                    self._push(child_id, out)
+                self._end(child_id)
+
+    def _call(self, node_id: str, fn, *args):
+        try:
+            return fn(*args)
+        except (StopIteration, KeyboardInterrupt, NodeError):
+            raise
+        except Exception as exc:
+            raise NodeError(node_id, exc) from exc
+
+    def _close(self, opened: list[str]) -> BaseException | None:
+        """Close every sink first (flush and finalise), then the other nodes.
+
+        ``close`` is called on every node exactly once, even on nodes whose
+        ``open`` never ran, so it must be safe in that state. The first error
+        is kept and re-raised after everything was closed.
+        """
+        first: BaseException | None = None
+        sinks = list(self.graph.sinks())
+        for node_id in [*sinks, *(i for i in self.graph.nodes if i not in sinks)]:
+            try:
+                self.graph.nodes[node_id].close()
+            except BaseException as exc:
+                log.error("node '%s' failed to close: %s", node_id, exc)
+                if first is None:
+                    first = NodeError(node_id, exc)
+        return first
+
+
+def run_graph(
+    graph: BuiltGraph, *, batch_size: int = DEFAULT_BATCH_SIZE, progress: Progress | None = None
+) -> RunReport:
+    return Executor(graph, batch_size=batch_size, progress=progress).run()
+
+
+__all__ = ["DEFAULT_BATCH_SIZE", "Executor", "ImupipeError", "RunReport", "run_graph"]

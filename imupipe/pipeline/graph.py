@@ -1,0 +1,300 @@
+"""The declarative graph: parsing a YAML file into a :class:`GraphSpec`.
+
+Parsing collects every structural problem (unknown keys, bad ids, duplicates,
+malformed nodes) as a :class:`~imupipe.errors.Diagnostic` instead of stopping at
+the first, so ``imupipe validate`` can report them all at once. Plugin-level
+checks (unknown plugins, parameters, inputs, cycles, schemas) live in
+:mod:`imupipe.pipeline.build`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ruamel.yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
+
+from imupipe.errors import Diagnostic, GraphError
+from imupipe.pipeline.plugin import Kind
+from imupipe.pipeline.yamlpos import (
+    NOWHERE,
+    Pos,
+    YamlSyntaxError,
+    compose,
+    parse_scalar,
+    positions,
+    to_python,
+)
+
+FORMAT_VERSION = 1
+SECTIONS: dict[str, Kind] = {"sources": "source", "stages": "stage", "sinks": "sink"}
+TOP_LEVEL_KEYS = ("imupipe", "sources", "stages", "sinks", "description")
+RESERVED_NODE_KEYS = ("plugin", "inputs")
+NODE_ID = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+@dataclass
+class NodeSpec:
+    """One node as written in the graph file, with the position of every part."""
+
+    id: str
+    kind: Kind
+    pos: Pos
+    plugin: str | None = None
+    plugin_pos: Pos = NOWHERE
+    inputs: list[tuple[str, Pos]] = field(default_factory=list)
+    inputs_pos: Pos = NOWHERE
+    params: dict[str, Any] = field(default_factory=dict)
+    #: parameter path -> (key position, value position)
+    param_pos: dict[tuple, tuple[Pos, Pos]] = field(default_factory=dict)
+    #: top-level parameter names set with --set (their paths resolve against the cwd)
+    overridden: set[str] = field(default_factory=set)
+
+    @property
+    def input_ids(self) -> list[str]:
+        return [i for i, _ in self.inputs]
+
+    def where(self, path: tuple = (), *, key: bool = False) -> Pos:
+        """Best position for a parameter path (falls back to its parents, then the node)."""
+        while path:
+            if path in self.param_pos:
+                k, v = self.param_pos[path]
+                return k if key else v
+            path = path[:-1]
+        return self.pos
+
+
+@dataclass
+class GraphSpec:
+    file: str
+    base_dir: Path
+    nodes: dict[str, NodeSpec] = field(default_factory=dict)
+    description: str = ""
+
+    def of_kind(self, kind: Kind) -> list[NodeSpec]:
+        return [n for n in self.nodes.values() if n.kind == kind]
+
+    def diag(self, pos: Pos, message: str) -> Diagnostic:
+        return Diagnostic(self.file, pos.line, pos.column, message)
+
+
+def _did_you_mean(word: str, options: list[str]) -> str:
+    from imupipe.registry import did_you_mean
+
+    match = did_you_mean(word, options)
+    return f" (did you mean '{match}'?)" if match else ""
+
+
+def load_graph(path: str | Path, overrides: list[str] | None = None) -> GraphSpec:
+    """Parse a graph file; raise :class:`GraphError` listing every structural problem."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise GraphError(
+            [Diagnostic(str(path), 0, 0, f"cannot read graph: {exc.strerror}")]
+        ) from exc
+    spec, problems = parse_graph(text, str(path), path.resolve().parent)
+    problems += apply_overrides(spec, overrides or [])
+    if problems:
+        raise GraphError(sorted(problems, key=lambda d: (d.line, d.column)))
+    return spec
+
+
+def parse_graph(text: str, file: str, base_dir: Path) -> tuple[GraphSpec, list[Diagnostic]]:
+    spec = GraphSpec(file=file, base_dir=base_dir)
+    problems: list[Diagnostic] = []
+    try:
+        root = compose(text)
+    except YamlSyntaxError as exc:
+        return spec, [spec.diag(exc.pos, str(exc))]
+    if root is None:
+        return spec, [spec.diag(Pos(1, 1), "the graph file is empty")]
+    if not isinstance(root, MappingNode):
+        return spec, [spec.diag(Pos.of(root), "a graph must be a mapping with 'imupipe: 1'")]
+
+    seen_top: set[str] = set()
+    first_id_pos: dict[str, Pos] = {}
+    for key_node, value in root.value:
+        key = to_python(key_node)
+        kpos = Pos.of(key_node)
+        if key in seen_top:
+            problems.append(spec.diag(kpos, f"duplicate top-level key '{key}'"))
+            continue
+        seen_top.add(key)
+        if key == "imupipe":
+            version = to_python(value)
+            if version != FORMAT_VERSION:
+                problems.append(
+                    spec.diag(
+                        Pos.of(value),
+                        f"unsupported graph format version {version!r}; this imupipe reads "
+                        f"'imupipe: {FORMAT_VERSION}'",
+                    )
+                )
+        elif key == "description":
+            spec.description = str(to_python(value))
+        elif key in SECTIONS:
+            problems += _parse_section(spec, SECTIONS[key], value, first_id_pos)
+        else:
+            problems.append(
+                spec.diag(
+                    kpos,
+                    f"unknown top-level key '{key}'"
+                    + (
+                        _did_you_mean(str(key), list(TOP_LEVEL_KEYS))
+                        or f" (allowed: {', '.join(TOP_LEVEL_KEYS)})"
+                    ),
+                )
+            )
+    if "imupipe" not in seen_top:
+        problems.append(
+            spec.diag(Pos(1, 1), f"missing 'imupipe: {FORMAT_VERSION}' (the graph format version)")
+        )
+    if "sources" not in seen_top:
+        problems.append(spec.diag(Pos(1, 1), "the graph has no 'sources' section"))
+    if "sinks" not in seen_top:
+        problems.append(spec.diag(Pos(1, 1), "the graph has no 'sinks' section"))
+    return spec, problems
+
+
+def _parse_section(
+    spec: GraphSpec, kind: Kind, node: Node, first_id_pos: dict[str, Pos]
+) -> list[Diagnostic]:
+    problems: list[Diagnostic] = []
+    if isinstance(node, ScalarNode) and to_python(node) is None:
+        return problems
+    if not isinstance(node, MappingNode):
+        return [spec.diag(Pos.of(node), f"'{kind}s' must be a mapping of node ids to nodes")]
+    for key_node, value in node.value:
+        node_id = str(to_python(key_node))
+        kpos = Pos.of(key_node)
+        if not NODE_ID.match(node_id):
+            problems.append(
+                spec.diag(kpos, f"invalid node id '{node_id}' (use letters, digits, _ and -)")
+            )
+        if node_id in first_id_pos:
+            first = first_id_pos[node_id]
+            problems.append(
+                spec.diag(
+                    kpos, f"duplicate node id '{node_id}' (first defined at line {first.line})"
+                )
+            )
+            continue
+        first_id_pos[node_id] = kpos
+        n = NodeSpec(id=node_id, kind=kind, pos=kpos)
+        spec.nodes[node_id] = n
+        if not isinstance(value, MappingNode):
+            problems.append(
+                spec.diag(
+                    Pos.of(value), f"{kind} '{node_id}' must be a mapping with a 'plugin' key"
+                )
+            )
+            continue
+        seen: set[str] = set()
+        for pk, pv in value.value:
+            pname = to_python(pk)
+            if pname in seen:
+                problems.append(
+                    spec.diag(Pos.of(pk), f"{kind} '{node_id}': duplicate key '{pname}'")
+                )
+                continue
+            seen.add(pname)
+            if pname == "plugin":
+                n.plugin_pos = Pos.of(pv)
+                plugin = to_python(pv)
+                if not isinstance(plugin, str) or not plugin:
+                    problems.append(
+                        spec.diag(Pos.of(pv), f"{kind} '{node_id}': 'plugin' must be a name")
+                    )
+                else:
+                    n.plugin = plugin
+            elif pname == "inputs":
+                n.inputs_pos = Pos.of(pv)
+                problems += _parse_inputs(spec, n, pv)
+            else:
+                n.params[str(pname)] = to_python(pv)
+                n.param_pos[(str(pname),)] = (Pos.of(pk), Pos.of(pv))
+                n.param_pos.update(positions(pv, (str(pname),)))
+        if n.plugin is None and "plugin" not in seen:
+            problems.append(spec.diag(kpos, f"{kind} '{node_id}' has no 'plugin' key"))
+    return problems
+
+
+def _parse_inputs(spec: GraphSpec, n: NodeSpec, node: Node) -> list[Diagnostic]:
+    if isinstance(node, ScalarNode):
+        value = to_python(node)
+        if isinstance(value, str):
+            n.inputs.append((value, Pos.of(node)))
+            return []
+        return [spec.diag(Pos.of(node), f"{n.kind} '{n.id}': 'inputs' must be a list of node ids")]
+    if not isinstance(node, SequenceNode):
+        return [spec.diag(Pos.of(node), f"{n.kind} '{n.id}': 'inputs' must be a list of node ids")]
+    problems = []
+    for item in node.value:
+        value = to_python(item)
+        if isinstance(value, str):
+            n.inputs.append((value, Pos.of(item)))
+        else:
+            problems.append(
+                spec.diag(Pos.of(item), f"{n.kind} '{n.id}': input {value!r} is not a node id")
+            )
+    return problems
+
+
+def apply_overrides(spec: GraphSpec, overrides: list[str]) -> list[Diagnostic]:
+    """Apply ``--set SECTION.NODE.PARAM[.SUB...]=VALUE`` overrides."""
+    problems = []
+    for item in overrides:
+        where = Diagnostic(f"--set {item}", 0, 0, "")
+        key, sep, raw = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or len(parts) < 3 or parts[0] not in SECTIONS:
+            problems.append(
+                Diagnostic(
+                    where.file,
+                    0,
+                    0,
+                    "expected SECTION.NODE.PARAM=VALUE, e.g. stages.declination.degrees=-8.1",
+                )
+            )
+            continue
+        section, node_id, *path = parts
+        n = spec.nodes.get(node_id)
+        if n is None or n.kind != SECTIONS[section]:
+            ids = [x.id for x in spec.of_kind(SECTIONS[section])]
+            problems.append(
+                Diagnostic(
+                    where.file,
+                    0,
+                    0,
+                    f"there is no node '{node_id}' in {section}{_did_you_mean(node_id, ids)}",
+                )
+            )
+            continue
+        try:
+            value = parse_scalar(raw)
+        except YamlSyntaxError as exc:
+            problems.append(Diagnostic(where.file, 0, 0, f"cannot parse the value: {exc}"))
+            continue
+        if path == ["plugin"] or path == ["inputs"]:
+            if path == ["plugin"]:
+                n.plugin = str(value)
+            else:
+                ids = value if isinstance(value, list) else [value]
+                n.inputs = [(str(v), NOWHERE) for v in ids]
+            continue
+        target = n.params
+        for p in path[:-1]:
+            target = target.setdefault(p, {})
+            if not isinstance(target, dict):
+                problems.append(Diagnostic(where.file, 0, 0, f"'{p}' is not a mapping"))
+                break
+        else:
+            target[path[-1]] = value
+            n.overridden.add(path[0])
+            for k in [k for k in n.param_pos if k[: len(path)] == tuple(path)]:
+                del n.param_pos[k]
+    return problems

@@ -1,0 +1,275 @@
+"""The ``csv`` source and sink (interfaces.md §4)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field as ParamField
+
+from imupipe.errors import DataError, SchemaMismatch
+from imupipe.formats.csv_codec import (
+    ChunkParser,
+    CsvLayout,
+    FieldColumns,
+    format_rows,
+    header_line,
+    iter_line_chunks,
+    layout_from_header,
+    read_header,
+    sniff_dtypes,
+)
+from imupipe.hookspecs import hookimpl
+from imupipe.pipeline.batch import Batch
+from imupipe.pipeline.build import ParamError
+from imupipe.pipeline.params import FilePath, Params
+from imupipe.pipeline.plugin import Sink, Source
+from imupipe.pipeline.schema import CANONICAL_FIELDS, FLOAT, INT, Field, Schema
+from imupipe.pipeline.units import TIME_UNITS_NS
+
+
+class ColumnMap(Params):
+    columns: list[str] = ParamField(description="CSV header names, one per component (x, y, z)")
+    unit: str = ParamField(description="unit of the values, e.g. deg/s, g, uT, lsb")
+
+
+class TimeColumn(Params):
+    column: str = ParamField(description="header name of the time column")
+    unit: Literal["s", "ms", "us", "ns"] = ParamField("s", description="unit of the time column")
+
+
+class CsvSourceParams(Params):
+    path: FilePath = ParamField(description="the CSV file (relative to the graph's folder)")
+    columns: dict[str, ColumnMap] | None = ParamField(
+        None,
+        description="column map for a foreign CSV: field name -> {columns: [...], unit: ...}; "
+        "leave out for a canonical imupipe CSV",
+    )
+    time: TimeColumn | None = ParamField(
+        None, description="time column of a foreign CSV: {column: 'Time (s)', unit: s}"
+    )
+    units: dict[str, str] = ParamField(
+        default_factory=dict,
+        description="units for canonical headers without [unit] (default lsb for raw fields)",
+    )
+    delimiter: str = ParamField(",", description="field separator")
+
+
+class CsvSource(Source):
+    name = "csv"
+    summary = "Read a canonical imupipe CSV, or any CSV through a column map"
+    Params = CsvSourceParams
+
+    def __init__(self, params: CsvSourceParams, ctx):
+        super().__init__(params, ctx)
+        self.path = Path(params.path)
+        if (params.columns is None) != (params.time is None):
+            raise ParamError(
+                "columns" if params.columns is None else "time",
+                "a column map needs both 'time:' and 'columns:'",
+            )
+        self._layout: CsvLayout | None = None
+        self._time_scale = 1
+        self.rows = 0
+        self.skipped_truncated = 0
+
+    def input_paths(self) -> list[Path]:
+        return [self.path]
+
+    def _build_layout(self) -> CsvLayout:
+        if not self.path.exists():
+            raise ParamError("path", f"no such file: {self.path}")
+        header, sample = read_header(self.path, self.params.delimiter)
+        dtypes = sniff_dtypes(sample, len(header))
+        if self.params.columns is None:
+            try:
+                return layout_from_header(header, dtypes, dict(self.params.units))
+            except ValueError as exc:
+                raise ParamError("path", f"{self.path}: {exc}") from None
+        return self._mapped_layout(header, dtypes)
+
+    def _mapped_layout(self, header: list[str], dtypes: list[np.dtype]) -> CsvLayout:
+        index = {name.strip(): i for i, name in enumerate(header)}
+
+        def find(name: str, param: str) -> int:
+            if name not in index:
+                from imupipe.registry import did_you_mean
+
+                hint = did_you_mean(name, list(index))
+                raise ParamError(
+                    param,
+                    f"{self.path}: no column {name!r} in the header"
+                    + (f" (did you mean {hint!r}?)" if hint else ""),
+                )
+            return index[name]
+
+        assert self.params.time is not None and self.params.columns is not None
+        t_col = find(self.params.time.column, "time")
+        self._time_scale = TIME_UNITS_NS[self.params.time.unit]
+        fields = []
+        for name, cmap in self.params.columns.items():
+            cols = tuple(find(c, "columns") for c in cmap.columns)
+            canonical_shape = CANONICAL_FIELDS.get(name, (None,))[0]
+            shape = () if len(cols) == 1 else (len(cols),)
+            if canonical_shape is not None and shape != canonical_shape:
+                raise ParamError(
+                    "columns",
+                    f"field '{name}' needs {int(np.prod(canonical_shape) or 1)} columns, "
+                    f"got {len(cols)}",
+                )
+            is_int = cmap.unit == "lsb" and all(dtypes[c] == INT for c in cols)
+            fields.append(
+                FieldColumns(Field(name, shape, cmap.unit, INT if is_int else FLOAT), cols)
+            )
+        return CsvLayout(tuple(header), t_col, tuple(fields))
+
+    def schema(self) -> Schema:
+        if self._layout is None:
+            self._layout = self._build_layout()
+        return Schema(self._layout.schema_fields, {"source": str(self.path)})
+
+    def batches(self, batch_size: int) -> Iterator[Batch]:
+        layout = self._layout or self._build_layout()
+        header, sample = read_header(self.path, self.params.delimiter)
+        width = len(header)
+        dtypes = sniff_dtypes(sample, width)
+        if self.params.time is not None and self._time_scale != 1:
+            dtypes[layout.time_column] = FLOAT
+        for fc in layout.fields:
+            for c in fc.columns:
+                dtypes[c] = fc.field.dtype
+        parser = ChunkParser(str(self.path), width, dtypes, self.params.delimiter)
+        with self.path.open(newline="", encoding="utf-8-sig") as fh:
+            fh.readline()
+            for lines, first, unterminated in iter_line_chunks(fh, batch_size, 2):
+                try:
+                    cols, present = parser.parse(lines, first)
+                except DataError:
+                    if not unterminated:
+                        raise
+                    # A crashed recorder leaves a cut-off last line: keep the complete ones.
+                    self.skipped_truncated += 1
+                    self.ctx.log.warning(
+                        "%s:%d: the last line is incomplete (truncated file?); skipped it",
+                        self.path,
+                        first + len(lines) - 1,
+                    )
+                    lines = lines[:-1]
+                    if not lines:
+                        break
+                    cols, present = parser.parse(lines, first)
+                self.rows += len(lines)
+                yield self._to_batch(layout, cols, present, first)
+
+    def _to_batch(self, layout: CsvLayout, cols, present, first_line: int) -> Batch:
+        t = cols[layout.time_column]
+        if present is not None and not present[:, layout.time_column].all():
+            bad = int(np.flatnonzero(~present[:, layout.time_column])[0])
+            raise DataError(f"{self.path}:{first_line + bad}: the time cell is empty")
+        if self._time_scale != 1:
+            t_ns = np.rint(np.asarray(t, np.float64) * self._time_scale).astype(np.int64)
+        else:
+            t_ns = np.asarray(t, np.int64)
+        columns: dict[str, np.ndarray] = {}
+        masks: dict[str, np.ndarray] = {}
+        for fc in layout.fields:
+            f = fc.field
+            if len(fc.columns) == 1:
+                arr = np.asarray(cols[fc.columns[0]], f.dtype)
+            else:
+                arr = np.stack([cols[c] for c in fc.columns], axis=1).astype(f.dtype, copy=False)
+            columns[f.name] = arr.reshape(len(t_ns), *f.shape)
+            if present is not None:
+                m = present[:, list(fc.columns)]
+                if not m.all():
+                    masks[f.name] = m.all(axis=1)
+        return Batch(t_ns, columns, masks)
+
+    def stats(self) -> dict:
+        out = {"rows": self.rows}
+        if self.skipped_truncated:
+            out["truncated_last_line_skipped"] = self.skipped_truncated
+        return out
+
+
+class CsvSinkParams(Params):
+    path: FilePath = ParamField(description="output CSV file (written atomically)")
+    fields: list[str] | None = ParamField(
+        None, description="fields to write, in this order (default: all)"
+    )
+
+
+class AtomicFile:
+    """Write to a temporary file beside ``path``; rename it into place on commit."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+        self.tmp = Path(tmp)
+        self.handle = os.fdopen(fd, "wb", buffering=1 << 20)
+
+    def commit(self) -> None:
+        self.handle.flush()
+        os.fsync(self.handle.fileno())
+        self.handle.close()
+        os.replace(self.tmp, self.path)
+
+    def discard(self) -> None:
+        self.handle.close()
+        self.tmp.unlink(missing_ok=True)
+
+
+class CsvSink(Sink):
+    name = "csv"
+    summary = "Write canonical imupipe CSV (atomically: temporary file, then rename)"
+    Params = CsvSinkParams
+    max_inputs = 1
+
+    def __init__(self, params: CsvSinkParams, ctx):
+        super().__init__(params, ctx)
+        self.path = Path(params.path)
+        self._out: AtomicFile | None = None
+        self.rows = 0
+
+    def output_paths(self) -> list[Path]:
+        return [self.path]
+
+    def accept(self, schemas: Mapping[str, Schema]) -> None:
+        (schema,) = schemas.values()
+        if self.params.fields is not None:
+            missing = [f for f in self.params.fields if f not in schema]
+            if missing:
+                raise SchemaMismatch(
+                    f"fields {missing} are not in its input (it has: {', '.join(schema.names)})",
+                    param="fields",
+                )
+            schema = schema.select(self.params.fields)
+        self.schema_out = schema
+
+    def open(self) -> None:
+        self._out = AtomicFile(self.path)
+        self._out.handle.write(header_line(self.schema_out).encode())
+
+    def write(self, batch: Batch, input_id: str) -> None:
+        assert self._out is not None
+        self._out.handle.write(format_rows(batch, self.schema_out))
+        self.rows += len(batch)
+
+    def close(self) -> None:
+        if self._out is not None:
+            out, self._out = self._out, None
+            out.commit()
+
+    def stats(self) -> dict:
+        return {"rows": self.rows, "path": str(self.path)}
+
+
+@hookimpl
+def imupipe_register_plugins(register):
+    register(CsvSource)
+    register(CsvSink)
