@@ -140,8 +140,16 @@ def sniff_dtypes(rows: Sequence[Sequence[str]], width: int) -> list[np.dtype]:
 class ChunkParser:
     """Parse chunks of data lines into column arrays (n, width) per dtype."""
 
-    def __init__(self, path: str, width: int, dtypes: Sequence[np.dtype], delimiter: str = ","):
+    def __init__(
+        self,
+        path: str,
+        width: int,
+        dtypes: Sequence[np.dtype],
+        delimiter: str = ",",
+        header: Sequence[str] = (),
+    ):
         self.path = path
+        self.header = list(header) or [f"#{j + 1}" for j in range(width)]
         self.width = width
         self.dtypes = list(dtypes)
         self.delimiter = delimiter
@@ -185,7 +193,8 @@ class ChunkParser:
                 except (ValueError, OverflowError):
                     kind = "an integer" if self.dtypes[j] == INT else "a number"
                     raise DataError(
-                        f"{self.path}:{lineno}: column {j + 1} is not {kind}: {cell!r}"
+                        f"{self.path}:{lineno}: column {j + 1} ({self.header[j]}) "
+                        f"is not {kind}: {cell!r}"
                     ) from None
         return values, present
 

@@ -252,7 +252,7 @@ def _check_cycles(spec: GraphSpec, problems: list[Diagnostic]) -> set[str]:
             if state.get(up) == 1:
                 loop = stack[stack.index(up) :]
                 on_cycle.update(loop)
-                path = " -> ".join([*reversed(loop), up])
+                path = " -> ".join([*reversed(loop), loop[-1]])  # in data-flow order
                 problems.append(spec.diag(pos, f"{_label(spec.nodes[node_id])}: cycle {path}"))
             elif up not in state:
                 visit(up)

@@ -142,7 +142,7 @@ class CsvSource(Source):
         for fc in layout.fields:
             for c in fc.columns:
                 dtypes[c] = fc.field.dtype
-        parser = ChunkParser(str(self.path), width, dtypes, self.params.delimiter)
+        parser = ChunkParser(str(self.path), width, dtypes, self.params.delimiter, header)
         with self.path.open(newline="", encoding="utf-8-sig") as fh:
             fh.readline()
             for lines, first, unterminated in iter_line_chunks(fh, batch_size, 2):

@@ -1,0 +1,253 @@
+"""The csv source and sink: exact round trips, foreign CSVs, bad rows, atomic output."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from imupipe.errors import DataError, GraphError, NodeError
+from imupipe.formats.csv_codec import format_rows, header_line
+from imupipe.pipeline.batch import Batch
+from imupipe.pipeline.schema import Field, Schema
+from imupipe.testing import build_yaml, run_yaml
+from tests.conftest import DATA
+
+PASS = """
+imupipe: 1
+sources: {{imu: {{plugin: csv, path: {src}}}}}
+sinks: {{out: {{plugin: csv, inputs: [imu], path: {dst}{extra}}}}}
+"""
+
+
+def passthrough(tmp_path, src, dst="out.csv", extra="", batch_size=4096):
+    run_yaml(PASS.format(src=src, dst=dst, extra=extra), tmp_path, batch_size=batch_size)
+    return tmp_path / dst
+
+
+RAW_HEADER = (
+    "t_ns,accel_x [lsb],accel_y [lsb],accel_z [lsb],temp [lsb],gyro_x [lsb],gyro_y [lsb],"
+    "gyro_z [lsb],mag_x [lsb],mag_y [lsb],mag_z [lsb]\n"
+)
+
+
+def test_canonical_raw_csv_is_byte_identical(tmp_path):
+    rng = np.random.default_rng(1)
+    rows = [
+        ",".join(
+            map(
+                str,
+                [
+                    1_700_000_000_000_000_000 + i * 20_000_000,
+                    *rng.integers(-32768, 32768, 10).tolist(),
+                ],
+            )
+        )
+        for i in range(5000)
+    ]
+    src = tmp_path / "raw.csv"
+    src.write_text(RAW_HEADER + "\n".join(rows) + "\n")
+    out = passthrough(tmp_path, "raw.csv", batch_size=333)
+    assert out.read_bytes() == src.read_bytes()
+
+
+def test_canonical_float_csv_with_gaps_nan_and_exponents_is_byte_identical(tmp_path):
+    header = (
+        "t_ns,dcm_00 [1],dcm_01 [1],dcm_02 [1],dcm_10 [1],dcm_11 [1],dcm_12 [1],"
+        "dcm_20 [1],dcm_21 [1],dcm_22 [1],angles_roll [deg],angles_pitch [deg],"
+        "angles_yaw [deg],temp [degC]\n"
+    )
+    rng = np.random.default_rng(2)
+    lines = []
+    for i in range(3000):
+        if i < 19:
+            lines.append(f"{i}," + "," * 12 + repr(float(rng.normal())))
+            continue
+        vals = rng.normal(size=13) * 10.0 ** rng.integers(-8, 20, 13)
+        cells = [repr(float(v)) for v in vals]
+        if i % 97 == 0:
+            cells[3] = "nan"
+        if i % 101 == 0:
+            cells[5] = "inf"
+        if i % 103 == 0:
+            cells[7] = "-0.0"
+        lines.append(f"{i}," + ",".join(cells))
+    src = tmp_path / "att.csv"
+    src.write_text(header + "\n".join(lines) + "\n")
+    out = passthrough(tmp_path, "att.csv", batch_size=256)
+    assert out.read_bytes() == src.read_bytes()
+
+
+finite_or_not = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    floats=hnp.arrays(
+        np.float64, st.tuples(st.integers(1, 40), st.just(3)), elements=finite_or_not
+    ),
+    ints=hnp.arrays(np.int64, st.just(3), elements=st.integers(-(2**62), 2**62)),
+    missing=st.lists(st.booleans(), min_size=1, max_size=40),
+)
+def test_property_round_trip_is_exact(tmp_path, floats, ints, missing):
+    n = floats.shape[0]
+    present = np.array((missing * n)[:n])
+    t = np.arange(n, dtype=np.int64) * 7 - 3
+    batch = Batch(
+        t,
+        {"gyro": floats, "count": np.full(n, ints[0]), "mag_ref": np.tile(ints, (n, 1))},
+        {"gyro": present},
+    )
+    schema = Schema(
+        (
+            Field("gyro", (3,), "rad/s"),
+            Field("count", (), "1", np.dtype(np.int64)),
+            Field("mag_ref", (3,), "lsb", np.dtype(np.int64)),
+        )
+    )
+    src = tmp_path / "h.csv"
+    src.write_bytes(header_line(schema).encode() + format_rows(batch, schema))
+    out = passthrough(tmp_path, "h.csv", "h2.csv", batch_size=7)
+    assert out.read_bytes() == src.read_bytes()
+    # and the values read back bit for bit
+    res = run_yaml(
+        "imupipe: 1\nsources: {imu: {plugin: csv, path: h.csv}}\n"
+        "sinks: {out: {plugin: memory, inputs: [imu]}}\n",
+        tmp_path,
+    )
+    got = res.output("out")
+    np.testing.assert_array_equal(got.t_ns, t)
+    m = got.mask("gyro")
+    m = np.ones(n, bool) if m is None else m
+    np.testing.assert_array_equal(m, present)
+    got_g, want_g = got["gyro"][present], floats[present]
+    assert np.array_equal(got_g, want_g, equal_nan=True)
+    finite = ~np.isnan(want_g)
+    np.testing.assert_array_equal(got_g[finite].view(np.int64), want_g[finite].view(np.int64))
+    np.testing.assert_array_equal(got["mag_ref"], np.tile(ints, (n, 1)))
+
+
+FUSION = f"""
+imupipe: 1
+sources:
+  imu:
+    plugin: csv
+    path: {DATA / "sensor_data.csv"}
+    time: {{column: "Time (s)", unit: s}}
+    columns:
+      gyro: {{columns: ["Gyroscope X (deg/s)", "Gyroscope Y (deg/s)", "Gyroscope Z (deg/s)"], unit: deg/s}}
+      accel: {{columns: ["Accelerometer X (g)", "Accelerometer Y (g)", "Accelerometer Z (g)"], unit: g}}
+      mag: {{columns: ["Magnetometer X (uT)", "Magnetometer Y (uT)", "Magnetometer Z (uT)"], unit: uT}}
+sinks:
+  out: {{plugin: memory, inputs: [imu]}}
+"""
+
+
+def test_foreign_csv_through_a_column_map(tmp_path):
+    res = run_yaml(FUSION, tmp_path)
+    out = res.output("out")
+    schema = res.graph.schemas["imu"]
+    assert [(f.name, f.unit) for f in schema] == [("gyro", "deg/s"), ("accel", "g"), ("mag", "uT")]
+    assert len(out) == 13514
+    assert out.t_ns[0] == 0 and out.t_ns[1] == 10_078_907
+    np.testing.assert_array_equal(out["gyro"][0], [0.01644619, -0.1517251, 0.1080897])
+    np.testing.assert_array_equal(out["accel"][0], [0.001015204, -0.02045836, 0.9970807])
+    np.testing.assert_array_equal(out["mag"][0], [15.3017, 0.4328527, -41.06483])
+    assert (np.diff(out.t_ns) > 0).all()
+
+
+def test_foreign_csv_unknown_column_did_you_mean(tmp_path):
+    with pytest.raises(GraphError) as info:
+        build_yaml(FUSION.replace('"Gyroscope X (deg/s)"', '"Gyroscope X (deg/sec)"'), tmp_path)
+    (d,) = info.value.diagnostics
+    assert "no column 'Gyroscope X (deg/sec)'" in d.message and "did you mean" in d.message
+
+
+def test_foreign_csv_without_a_map_says_how(tmp_path):
+    with pytest.raises(GraphError) as info:
+        build_yaml(PASS.format(src=DATA / "sensor_data.csv", dst="o.csv", extra=""), tmp_path)
+    assert "column map" in str(info.value) and "'Time (s)'" in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("bad_line", "message"),
+    [
+        ("3,1,2", "expected 11 columns, got 3"),
+        ("3,1,2,x,4,5,6,7,8,9,10", "column 4 (accel_z [lsb]) is not a number: 'x'"),
+    ],
+)
+def test_bad_rows_name_file_and_line(tmp_path, bad_line, message):
+    good = ",".join(["1"] * 11)
+    (tmp_path / "bad.csv").write_text(RAW_HEADER + "\n".join([good] * 6 + [bad_line, good]) + "\n")
+    with pytest.raises(NodeError) as info:
+        passthrough(tmp_path, "bad.csv", batch_size=4)
+    assert f"bad.csv:8: {message}" in str(info.value)
+    assert info.value.node_id == "imu"
+
+
+def test_truncated_last_line_keeps_every_complete_row(tmp_path, caplog):
+    good = [",".join([str(i)] + ["1"] * 10) for i in range(10)]
+    (tmp_path / "cut.csv").write_text(RAW_HEADER + "\n".join(good) + "\n10,1,1,1,")
+    out = passthrough(tmp_path, "cut.csv", batch_size=4)
+    assert out.read_text() == RAW_HEADER + "\n".join(good) + "\n"
+    assert "incomplete" in caplog.text
+
+
+def test_sink_refuses_to_overwrite_the_graph_input(tmp_path):
+    (tmp_path / "in.csv").write_text(RAW_HEADER + ",".join(["1"] * 11) + "\n")
+    with pytest.raises(GraphError) as info:
+        build_yaml(PASS.format(src="in.csv", dst="./in.csv", extra=""), tmp_path)
+    assert "refusing to overwrite" in str(info.value)
+    assert (tmp_path / "in.csv").read_text().count("\n") == 2
+
+
+def test_sink_is_atomic_and_takes_fields(tmp_path):
+    (tmp_path / "in.csv").write_text(RAW_HEADER + ",".join(["1"] * 11) + "\n")
+    (tmp_path / "out.csv").write_text("old\n")
+    graph = build_yaml(
+        PASS.format(src="in.csv", dst="out.csv", extra=", fields: [gyro, temp]"), tmp_path
+    )
+    sink = graph.sinks()["out"]
+    sink.open()
+    sink.write(
+        Batch(
+            np.array([5]),
+            {
+                "gyro": np.array([[1, 2, 3]]),
+                "temp": np.array([4]),
+                "accel": np.zeros((1, 3), int),
+                "mag": np.zeros((1, 3), int),
+            },
+        ),
+        "imu",
+    )
+    assert (tmp_path / "out.csv").read_text() == "old\n"  # untouched until close
+    sink.close()
+    assert (tmp_path / "out.csv").read_text() == (
+        "t_ns,gyro_x [lsb],gyro_y [lsb],gyro_z [lsb],temp [lsb]\n5,1,2,3,4\n"
+    )
+    assert not list(tmp_path.glob(".*.part"))
+
+
+def test_sink_unknown_field(tmp_path):
+    (tmp_path / "in.csv").write_text(RAW_HEADER + ",".join(["1"] * 11) + "\n")
+    with pytest.raises(GraphError) as info:
+        build_yaml(PASS.format(src="in.csv", dst="o.csv", extra=", fields: [gyro, dcm]"), tmp_path)
+    assert "['dcm'] are not in its input" in str(info.value)
+
+
+def test_relative_paths_resolve_against_the_graph_folder(tmp_path, monkeypatch):
+    sub = tmp_path / "g"
+    sub.mkdir()
+    (sub / "in.csv").write_text(RAW_HEADER + ",".join(["1"] * 11) + "\n")
+    monkeypatch.chdir(tmp_path)
+    passthrough(sub, "in.csv", "o.csv")
+    assert (sub / "o.csv").exists() and not (tmp_path / "o.csv").exists()
+
+
+def test_data_error_type():
+    assert issubclass(DataError, Exception)
