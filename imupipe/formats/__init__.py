@@ -1,0 +1,1 @@
+"""Log formats: readers and summaries for MCAP (and, elsewhere, ROS bags and CSV)."""

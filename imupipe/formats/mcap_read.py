@@ -1,0 +1,987 @@
+"""A linear, bounded-memory MCAP reader that survives truncated and unusual files.
+
+Why not ``mcap.reader.make_reader(...).iter_messages()``: it relies on the summary
+section when one exists and fails (``KeyError``) on valid chunk-indexed files whose
+summary does not repeat the channels/schemas (112 of the 416 conformance files), and
+for unindexed files it sorts messages in memory by default. This module reads the
+file front to back instead, holding at most one chunk (compressed + decompressed) and
+a small read buffer in memory, and yields messages in file order.
+
+Robustness:
+
+* every valid MCAP: chunked or not, indexed or not, with or without summary, padded
+  records (records longer than the fields we know are skipped by their length),
+  unknown opcodes (skipped), out-of-order log times (yielded as they come);
+* chunk compression ``""`` (none), ``"zstd"``, ``"lz4"`` (LZ4 frame format);
+* truncated files (a crashed recorder): every complete message is yielded, including
+  the decodable part of a chunk cut in the middle; the scan then stops and reports
+  ``truncated=True`` with the byte offset, never raising;
+* chunk CRCs are checked (when non-zero); a chunk that fails its CRC or does not
+  decompress is skipped with a warning rather than yielding corrupt messages.
+
+Use :func:`scan_mcap` when you want to look at ``.truncated`` / ``.warnings`` after
+iterating, or :func:`iter_mcap`, which does the same and also emits a
+:class:`McapWarning` through :mod:`warnings` when the file was damaged.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+import warnings as _warnings
+import zlib
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import IO, Any, NamedTuple
+
+import lz4.frame
+import zstandard
+
+__all__ = [
+    "MAGIC",
+    "Channel",
+    "McapError",
+    "McapMessage",
+    "McapScan",
+    "McapWarning",
+    "Schema",
+    "iter_mcap",
+    "scan_mcap",
+]
+
+MAGIC = b"\x89MCAP0\r\n"
+
+# Opcodes (mcap.dev/spec).
+OP_HEADER = 0x01
+OP_FOOTER = 0x02
+OP_SCHEMA = 0x03
+OP_CHANNEL = 0x04
+OP_MESSAGE = 0x05
+OP_CHUNK = 0x06
+OP_MESSAGE_INDEX = 0x07
+OP_CHUNK_INDEX = 0x08
+OP_ATTACHMENT = 0x09
+OP_ATTACHMENT_INDEX = 0x0A
+OP_STATISTICS = 0x0B
+OP_METADATA = 0x0C
+OP_METADATA_INDEX = 0x0D
+OP_SUMMARY_OFFSET = 0x0E
+OP_DATA_END = 0x0F
+
+_OP_NAMES = {
+    OP_HEADER: "Header",
+    OP_FOOTER: "Footer",
+    OP_SCHEMA: "Schema",
+    OP_CHANNEL: "Channel",
+    OP_MESSAGE: "Message",
+    OP_CHUNK: "Chunk",
+    OP_MESSAGE_INDEX: "MessageIndex",
+    OP_CHUNK_INDEX: "ChunkIndex",
+    OP_ATTACHMENT: "Attachment",
+    OP_ATTACHMENT_INDEX: "AttachmentIndex",
+    OP_STATISTICS: "Statistics",
+    OP_METADATA: "Metadata",
+    OP_METADATA_INDEX: "MetadataIndex",
+    OP_SUMMARY_OFFSET: "SummaryOffset",
+    OP_DATA_END: "DataEnd",
+}
+
+_REC_HDR = struct.Struct("<BQ")  # opcode, content length
+# A record header immediately followed by a Message body: opcode, length, channel_id,
+# sequence, log_time, publish_time. One unpack per message on the hot path.
+_REC_MSG = struct.Struct("<BQHIQQ")
+_MSG_FIXED = 22  # channel_id u16 + sequence u32 + log_time u64 + publish_time u64
+_CHUNK_FIXED = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression len
+_U64 = struct.Struct("<Q")
+
+_BLOCK = 1 << 20  # read-ahead size of the top-level record buffer
+_PIECE = 64 << 20  # largest single read() on streams of unknown length
+_SKIP_THRESHOLD = 8 << 20  # records we do not need that are larger are skipped, not loaded
+DEFAULT_MAX_RECORD_SIZE = 2 << 30  # a record (or chunk) claiming more is treated as damage
+
+
+class McapError(ValueError):
+    """The input is not an MCAP file (bad magic) or cannot be read at all."""
+
+
+class McapWarning(UserWarning):
+    """The MCAP file is damaged (truncated, bad CRC, malformed records); data was recovered."""
+
+
+class _Malformed(Exception):
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class Schema:
+    id: int
+    name: str
+    encoding: str
+    data: bytes
+
+
+@dataclass(frozen=True, slots=True, eq=True)
+class Channel:
+    id: int
+    topic: str
+    message_encoding: str
+    metadata: dict[str, str] = field(default_factory=dict, hash=False)
+    schema_id: int = 0
+
+
+class McapMessage(NamedTuple):
+    """One message, in file order. ``data`` is a ``bytes`` copy (safe to keep)."""
+
+    channel: Channel
+    schema: Schema | None
+    sequence: int
+    log_time: int
+    publish_time: int
+    data: bytes
+
+    @property
+    def topic(self) -> str:
+        return self.channel.topic
+
+    @property
+    def channel_id(self) -> int:
+        return self.channel.id
+
+
+_new_message = tuple.__new__
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+class _Cur:
+    """Bounds-checked little-endian cursor over ``buf[pos:end]`` (for the rare records)."""
+
+    __slots__ = ("buf", "end", "pos")
+
+    def __init__(self, buf: Any, pos: int, end: int) -> None:
+        self.buf = buf
+        self.pos = pos
+        self.end = end
+
+    def _take(self, n: int) -> int:
+        p = self.pos
+        if n < 0 or p + n > self.end:
+            raise _Malformed("field runs past the end of its record")
+        self.pos = p + n
+        return p
+
+    def u8(self) -> int:
+        return self.buf[self._take(1)]
+
+    def u16(self) -> int:
+        return struct.unpack_from("<H", self.buf, self._take(2))[0]
+
+    def u32(self) -> int:
+        return struct.unpack_from("<I", self.buf, self._take(4))[0]
+
+    def u64(self) -> int:
+        return struct.unpack_from("<Q", self.buf, self._take(8))[0]
+
+    def raw(self, n: int) -> bytes:
+        p = self._take(n)
+        return bytes(self.buf[p : p + n])
+
+    def string(self) -> str:
+        return self.raw(self.u32()).decode("utf-8", "replace")
+
+    def bytes4(self) -> bytes:
+        return self.raw(self.u32())
+
+    def str_map(self) -> dict[str, str]:
+        n = self.u32()
+        sub = _Cur(self.buf, self._take(n), self.pos)
+        out: dict[str, str] = {}
+        while sub.pos < sub.end:
+            k = sub.string()
+            out[k] = sub.string()
+        return out
+
+    def u16_u64_map(self) -> dict[int, int]:
+        n = self.u32()
+        sub = _Cur(self.buf, self._take(n), self.pos)
+        out: dict[int, int] = {}
+        while sub.pos < sub.end:
+            k = sub.u16()
+            out[k] = sub.u64()
+        return out
+
+
+def _parse_schema(c: _Cur) -> Schema:
+    sid = c.u16()
+    name = c.string()
+    enc = c.string()
+    return Schema(sid, name, enc, c.bytes4())
+
+
+def _parse_channel(c: _Cur) -> Channel:
+    cid = c.u16()
+    sid = c.u16()
+    topic = c.string()
+    enc = c.string()
+    return Channel(cid, topic, enc, c.str_map(), sid)
+
+
+def _parse_statistics(c: _Cur) -> dict[str, Any]:
+    return {
+        "message_count": c.u64(),
+        "schema_count": c.u16(),
+        "channel_count": c.u32(),
+        "attachment_count": c.u32(),
+        "metadata_count": c.u32(),
+        "chunk_count": c.u32(),
+        "message_start_time": c.u64(),
+        "message_end_time": c.u64(),
+        "channel_message_counts": c.u16_u64_map(),
+    }
+
+
+def _parse_chunk_index(c: _Cur) -> dict[str, Any]:
+    return {
+        "message_start_time": c.u64(),
+        "message_end_time": c.u64(),
+        "chunk_start_offset": c.u64(),
+        "chunk_length": c.u64(),
+        "message_index_offsets": c.u16_u64_map(),
+        "message_index_length": c.u64(),
+        "compression": c.string(),
+        "compressed_size": c.u64(),
+        "uncompressed_size": c.u64(),
+    }
+
+
+def _parse_footer(c: _Cur) -> dict[str, int]:
+    return {"summary_start": c.u64(), "summary_offset_start": c.u64(), "summary_crc": c.u32()}
+
+
+# --------------------------------------------------------------------------- the scan
+
+
+class McapScan:
+    """One linear pass over an MCAP file: iterate it for :class:`McapMessage` objects.
+
+    ``McapScan(source, topics=None)`` where *source* is a path or a binary file object
+    (read from its current position; need not be seekable). A path is opened and closed
+    by the scan; a file object is left open. The scan is single-use.
+
+    After (or during) iteration the attributes describe what was seen:
+
+    ``truncated`` (the file ends before its footer + closing magic, or a record claims
+    more bytes than exist), ``truncated_at`` (byte offset of the first incomplete
+    record), ``file_size``, ``warnings`` (human-readable problems, including a final
+    "file truncated at byte N; recovered K messages"), ``bytes_read`` (bytes consumed),
+    ``message_count`` (messages yielded), ``done`` (the scan reached the end of the
+    input; False after an early ``close()``), and file structure: ``header``,
+    ``footer``, ``statistics`` (dict or None), ``has_summary``, ``chunk_count``,
+    ``compressions`` (compression -> chunk count, ``""`` = none),
+    ``message_index_count``, ``chunk_index_count``, ``attachment_count``,
+    ``metadata_count``, ``attachment_index_count``, ``metadata_index_count``,
+    ``channels``/``schemas`` (id -> record), ``chunks_skipped`` (not decompressed
+    because their index showed no wanted topic).
+
+    With ``topics`` given, only messages on those topics are yielded; if the file is
+    seekable and has a chunk index, chunks holding none of them are not decompressed.
+    """
+
+    def __init__(
+        self,
+        source: str | os.PathLike[str] | IO[bytes],
+        *,
+        topics: Iterable[str] | None = None,
+        validate_crc: bool = True,
+        warn: bool = False,
+        max_record_size: int = DEFAULT_MAX_RECORD_SIZE,
+    ) -> None:
+        if isinstance(source, (str, os.PathLike)):
+            self.path: str | None = os.fspath(source)
+            self._f: Any = open(self.path, "rb")  # noqa: SIM115 - closed by the scan
+            self._owns = True
+        else:
+            self.path = getattr(source, "name", None)
+            if not isinstance(self.path, str):
+                self.path = None
+            self._f = source
+            self._owns = False
+        self._topics = None if topics is None else frozenset(topics)
+        self._validate_crc = validate_crc
+        self._warn = warn
+        self._max_record = max_record_size
+
+        self.truncated = False
+        self.truncated_at: int | None = None
+        self.warnings: list[str] = []
+        self.bytes_read = 0
+        self.message_count = 0
+        self.done = False
+        self.header: dict[str, str] | None = None
+        self.footer: dict[str, int] | None = None
+        self.statistics: dict[str, Any] | None = None
+        self.has_summary = False
+        self.chunk_count = 0
+        self.compressions: dict[str, int] = {}
+        self.message_index_count = 0
+        self.chunk_index_count = 0
+        self.attachment_count = 0
+        self.metadata_count = 0
+        self.attachment_index_count = 0
+        self.metadata_index_count = 0
+        self.chunks_skipped = 0
+        self.channels: dict[int, Channel] = {}
+        self.schemas: dict[int, Schema] = {}
+
+        # channel id -> (Channel, Schema | None) for channels whose messages we yield
+        self._targets: dict[int, tuple[Channel, Schema | None]] = {}
+        self._unknown_warned: set[int] = set()
+        self._trunc_reason = ""
+        self._summary: dict[str, Any] | None = None  # footer-located summary (lazy)
+        self._in_summary = False
+        self._aborted = False
+        self._finished = False
+
+        try:
+            self._origin = 0
+            self._seekable = False
+            try:
+                if self._f.seekable():
+                    self._origin = self._f.tell()
+                    self._seekable = True
+            except (AttributeError, OSError, ValueError):
+                pass
+            self.file_size: int | None = self._stat_size()
+            self._pos_in_file = 0  # bytes read from the file, relative to _origin
+            head = self._read(len(MAGIC))
+            if head != MAGIC:
+                if MAGIC.startswith(head):
+                    self._set_truncated(0, "the file ends inside the opening magic")
+                    self._first: bytes | None = None
+                else:
+                    raise McapError(f"{self.path or 'input'}: not an MCAP file (bad magic)")
+            else:
+                self._first = b""
+        except BaseException:
+            self._close()
+            raise
+        self._gen = self._run()
+
+    # -- iteration -------------------------------------------------------------------
+
+    def __iter__(self) -> Iterator[McapMessage]:
+        return self._gen
+
+    def __next__(self) -> McapMessage:
+        return next(self._gen)
+
+    def close(self) -> None:
+        """Stop early and release the file (also done when iteration ends)."""
+        self._gen.close()
+        self._close()
+
+    def __enter__(self) -> McapScan:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def read_all(self) -> McapScan:
+        """Run the scan to the end, discarding messages (for the structure/counters)."""
+        for _ in self._gen:
+            pass
+        return self
+
+    @property
+    def ok(self) -> bool:
+        """True when the file was complete and nothing looked wrong."""
+        return self.done and not self.truncated and not self.warnings
+
+    # -- low-level I/O ---------------------------------------------------------------
+
+    def _stat_size(self) -> int | None:
+        if not self._seekable:
+            return None
+        try:
+            return os.fstat(self._f.fileno()).st_size - self._origin
+        except (AttributeError, OSError, ValueError, io.UnsupportedOperation):
+            pass
+        try:
+            here = self._f.tell()
+            end = self._f.seek(0, os.SEEK_END)
+            self._f.seek(here)
+            return end - self._origin
+        except (OSError, ValueError):
+            return None
+
+    def _read(self, amount: int) -> bytes:
+        """Read up to *amount* bytes (fewer only at EOF), in bounded pieces."""
+        f = self._f
+        if self.file_size is not None:
+            left = self.file_size - self._pos_in_file
+            if left < amount:
+                self.file_size = self._stat_size() or self.file_size  # a growing file?
+                amount = min(amount, max(self.file_size - self._pos_in_file, 0))
+        if amount <= 0:
+            return b""
+        data = f.read(min(amount, _PIECE)) or b""
+        if len(data) < amount and data:
+            pieces = [data]
+            got = len(data)
+            while got < amount:
+                more = f.read(min(amount - got, _PIECE))
+                if not more:
+                    break
+                pieces.append(more)
+                got += len(more)
+            data = b"".join(pieces)
+        self._pos_in_file += len(data)
+        return data
+
+    def _skip(self, amount: int) -> int:
+        """Skip *amount* bytes of the file without keeping them; return how many existed."""
+        if amount <= 0:
+            return 0
+        if self._seekable and self.file_size is not None:
+            left = self.file_size - self._pos_in_file
+            if left < amount:
+                self.file_size = self._stat_size() or self.file_size
+                left = self.file_size - self._pos_in_file
+            n = max(0, min(amount, left))
+            self._f.seek(self._origin + self._pos_in_file + n)
+            self._pos_in_file += n
+            return n
+        got = 0
+        while got < amount:
+            chunk = self._f.read(min(amount - got, _BLOCK))
+            if not chunk:
+                break
+            got += len(chunk)
+        self._pos_in_file += got
+        return got
+
+    def _close(self) -> None:
+        if self._owns and self._f is not None:
+            try:
+                self._f.close()
+            finally:
+                self._f = None
+
+    # -- bookkeeping -----------------------------------------------------------------
+
+    def _set_truncated(self, offset: int, reason: str) -> None:
+        if not self.truncated:
+            self.truncated = True
+            self.truncated_at = offset
+            self._trunc_reason = reason
+
+    def _problem(self, text: str) -> None:
+        self.warnings.append(text)
+
+    def _finish(self, consumed: int) -> None:
+        if self._finished:
+            return
+        self._finished = True
+        self.done = not self._aborted
+        self.bytes_read = consumed
+        if self.truncated:
+            size = self.file_size if self.file_size is not None else self._pos_in_file
+            self._problem(
+                f"file truncated at byte {size} ({self._trunc_reason}; last complete "
+                f"record ends at byte {self.truncated_at}); recovered "
+                f"{self.message_count} message{'s' if self.message_count != 1 else ''}"
+            )
+        self._close()
+        if self._warn:
+            where = self.path or "MCAP input"
+            for w in self.warnings:
+                _warnings.warn(f"{where}: {w}", McapWarning, stacklevel=3)
+
+    # -- channels --------------------------------------------------------------------
+
+    def _add_schema(self, s: Schema) -> None:
+        if s.id == 0:
+            self._problem("a Schema record uses the reserved id 0; ignored")
+            return
+        self.schemas[s.id] = s
+
+    def _add_channel(self, ch: Channel) -> None:
+        old = self.channels.get(ch.id)
+        if old is not None and old == ch and ch.id in self._targets:
+            return  # a repeat (in another chunk or the summary)
+        self.channels[ch.id] = ch
+        sch = None
+        if ch.schema_id != 0:
+            sch = self.schemas.get(ch.schema_id)
+            if sch is None:
+                sch = self._summary_lookup().get("schemas", {}).get(ch.schema_id)
+                if sch is None:
+                    self._problem(
+                        f"channel {ch.id} ({ch.topic!r}) refers to schema {ch.schema_id}, "
+                        "which is not defined before it; reading its messages without a schema"
+                    )
+        if self._topics is None or ch.topic in self._topics:
+            self._targets[ch.id] = (ch, sch)
+        else:
+            self._targets.pop(ch.id, None)
+
+    def _unknown_channel(self, cid: int) -> tuple[Channel, Schema | None] | None:
+        """A message on a channel id never defined before it (invalid, but recoverable)."""
+        ch = self._summary_lookup().get("channels", {}).get(cid)
+        if cid not in self._unknown_warned:
+            self._unknown_warned.add(cid)
+            if ch is not None and self.chunks_skipped:
+                pass  # defined in a chunk we skipped (topic filter): the summary has it
+            elif ch is not None:
+                self._problem(
+                    f"messages on channel {cid} come before its Channel record; "
+                    "using the channel from the summary section"
+                )
+            else:
+                self._problem(
+                    f"messages on channel {cid}, which is defined nowhere in the file; "
+                    "reading them with an empty topic"
+                )
+        if ch is None:
+            ch = Channel(cid, "", "", {}, 0)
+        else:
+            sch = self._summary_lookup().get("schemas", {}).get(ch.schema_id)
+            if sch is not None and ch.schema_id not in self.schemas:
+                self.schemas[ch.schema_id] = sch
+        self._add_channel(ch)
+        return self._targets.get(cid)
+
+    def _summary_lookup(self) -> dict[str, Any]:
+        """Channels, schemas and chunk indexes from the summary section, found via the
+        footer (seekable inputs only). Loaded once; empty when unavailable."""
+        if self._summary is not None:
+            return self._summary
+        self._summary = {}
+        if not self._seekable or self.file_size is None or self._f is None:
+            return self._summary
+        f = self._f
+        here = f.tell()
+        try:
+            tail_len = 9 + 20 + len(MAGIC)
+            if self.file_size < len(MAGIC) + tail_len:
+                return self._summary
+            f.seek(self._origin + self.file_size - tail_len)
+            tail = f.read(tail_len)
+            if len(tail) != tail_len or tail[-8:] != MAGIC or tail[0] != OP_FOOTER:
+                return self._summary
+            (length,) = _U64.unpack_from(tail, 1)
+            if length < 20:
+                return self._summary
+            footer = _parse_footer(_Cur(tail, 9, 29))
+            start = footer["summary_start"]
+            stop = footer["summary_offset_start"] or (self.file_size - tail_len)
+            if not start or not (len(MAGIC) <= start < stop <= self.file_size - tail_len):
+                return self._summary
+            if stop - start > 256 << 20:
+                return self._summary
+            f.seek(self._origin + start)
+            blob = f.read(stop - start)
+            schemas: dict[int, Schema] = {}
+            channels: dict[int, Channel] = {}
+            chunk_index: dict[int, dict[str, Any]] = {}
+            pos = 0
+            while pos + 9 <= len(blob):
+                op, ln = _REC_HDR.unpack_from(blob, pos)
+                body, end = pos + 9, pos + 9 + ln
+                if end > len(blob):
+                    break
+                try:
+                    if op == OP_SCHEMA:
+                        s = _parse_schema(_Cur(blob, body, end))
+                        schemas[s.id] = s
+                    elif op == OP_CHANNEL:
+                        c = _parse_channel(_Cur(blob, body, end))
+                        channels[c.id] = c
+                    elif op == OP_CHUNK_INDEX:
+                        ci = _parse_chunk_index(_Cur(blob, body, end))
+                        chunk_index[ci["chunk_start_offset"]] = ci
+                except _Malformed:
+                    pass
+                pos = end
+            # Skipping chunks loses the Schema/Channel records inside them, so it is only
+            # safe when the summary repeats every channel (and schema) the chunks use.
+            used = {cid for ci in chunk_index.values() for cid in ci["message_index_offsets"]}
+            skip_ok = all(
+                cid in channels
+                and (channels[cid].schema_id == 0 or channels[cid].schema_id in schemas)
+                for cid in used
+            )
+            self._summary = {
+                "schemas": schemas,
+                "channels": channels,
+                "chunks": chunk_index if skip_ok else {},
+            }
+        except (OSError, ValueError):
+            pass
+        finally:
+            f.seek(here)
+        return self._summary
+
+    def _chunk_wanted(self, offset: int) -> bool:
+        """False only when the chunk index proves the chunk has no wanted message."""
+        ci = self._summary_lookup().get("chunks", {}).get(offset)
+        if ci is None:
+            return True
+        ids = ci["message_index_offsets"]
+        if not ids:
+            return True  # no message index: the chunk index says nothing about channels
+        known = self._summary_lookup().get("channels", {})
+        for cid in ids:
+            ch = self.channels.get(cid) or known.get(cid)
+            if ch is None or ch.topic in self._topics:  # type: ignore[operator]
+                return True
+        return False
+
+    # -- chunks ----------------------------------------------------------------------
+
+    def _chunk_records(self, buf: bytes, body: int, end: int, rec_off: int) -> bytes | None:
+        """Decompressed records of a complete Chunk record ``buf[body:end]``."""
+        try:
+            c = _Cur(buf, body, end)
+            _start, _stop, usize, crc, clen = _CHUNK_FIXED.unpack_from(buf, c._take(32))
+            comp = c.raw(clen).decode("utf-8", "replace")
+            rlen = c.u64()
+            p = c._take(rlen)
+        except (_Malformed, struct.error):
+            self._problem(f"malformed Chunk record at byte {rec_off}; skipped")
+            return None
+        self.chunk_count += 1
+        self.compressions[comp] = self.compressions.get(comp, 0) + 1
+        if self._topics is not None and not self._chunk_wanted(rec_off):
+            self.chunks_skipped += 1
+            return None
+        if usize > self._max_record:
+            self._problem(f"Chunk at byte {rec_off} claims {usize} uncompressed bytes; skipped")
+            return None
+        try:
+            if comp == "":
+                data = buf[p : p + rlen]
+            elif comp == "zstd":
+                src = memoryview(buf)[p : p + rlen]
+                fcs = zstandard.frame_content_size(src)
+                if fcs > usize:
+                    raise ValueError(f"zstd frame holds {fcs} bytes, chunk says {usize}")
+                data = zstandard.ZstdDecompressor().decompress(src, max_output_size=usize)
+            elif comp == "lz4":
+                src = memoryview(buf)[p : p + rlen]
+                data = lz4.frame.LZ4FrameDecompressor().decompress(src, max_length=usize + 1)
+            else:
+                self._problem(f"Chunk at byte {rec_off} uses unsupported compression {comp!r}")
+                return None
+        except Exception as e:  # zstd/lz4 raise their own error types
+            self._problem(f"Chunk at byte {rec_off} does not decompress ({e}); skipped")
+            return None
+        if len(data) != usize:
+            self._problem(
+                f"Chunk at byte {rec_off}: {len(data)} bytes after decompression, "
+                f"header says {usize}"
+            )
+        if self._validate_crc and crc != 0:
+            actual = zlib.crc32(data)
+            if actual != crc:
+                self._problem(
+                    f"Chunk at byte {rec_off} fails its CRC (stored {crc:#010x}, "
+                    f"computed {actual:#010x}); its messages were skipped"
+                )
+                return None
+        return data
+
+    def _partial_chunk_records(self, buf: bytes, body: int, avail_end: int, rec_off: int) -> bytes:
+        """What can be decoded from a Chunk record cut short by the end of the file."""
+        try:
+            c = _Cur(buf, body, avail_end)
+            _start, _stop, usize, _crc, clen = _CHUNK_FIXED.unpack_from(buf, c._take(32))
+            comp = c.raw(clen).decode("utf-8", "replace")
+            rlen = c.u64()
+        except (_Malformed, struct.error):
+            return b""
+        self.chunk_count += 1
+        self.compressions[comp] = self.compressions.get(comp, 0) + 1
+        p = c.pos
+        src = memoryview(buf)[p : min(p + rlen, avail_end)]
+        limit = min(usize, self._max_record)
+        try:
+            if comp == "":
+                return bytes(src)
+            if comp == "zstd":
+                return zstandard.ZstdDecompressor().decompressobj().decompress(src)[:limit]
+            if comp == "lz4":
+                return lz4.frame.LZ4FrameDecompressor().decompress(src, max_length=limit)
+        except Exception:
+            return b""
+        return b""
+
+    def _chunk_messages(self, data: bytes, rec_off: int, partial: bool) -> Iterator[McapMessage]:
+        """Messages in the decompressed records of one chunk (the hot loop)."""
+        n = len(data)
+        off = 0
+        k = 0
+        unpack_msg = _REC_MSG.unpack_from
+        unpack_hdr = _REC_HDR.unpack_from
+        targets_get = self._targets.get
+        channels = self.channels
+        new = _new_message
+        M = McapMessage
+        try:
+            while off + 31 <= n:
+                op, ln, cid, seq, lt, pt = unpack_msg(data, off)
+                end = off + 9 + ln
+                if end > n:
+                    break
+                if op == 5 and ln >= 22:
+                    t = targets_get(cid)
+                    if t is None:
+                        if cid in channels:
+                            off = end
+                            continue
+                        t = self._unknown_channel(cid)
+                        if t is None:
+                            off = end
+                            continue
+                    k += 1
+                    yield new(M, (t[0], t[1], seq, lt, pt, data[off + 31 : end]))
+                else:
+                    self._inner_record(data, op, off + 9, end, rec_off)
+                off = end
+            # tail: records shorter than a message header
+            while off + 9 <= n:
+                op, ln = unpack_hdr(data, off)
+                end = off + 9 + ln
+                if end > n:
+                    break
+                self._inner_record(data, op, off + 9, end, rec_off)
+                off = end
+            if off != n and not partial:
+                self._problem(
+                    f"Chunk at byte {rec_off}: {n - off} stray bytes at the end of its "
+                    "records; ignored"
+                )
+        finally:
+            self.message_count += k
+
+    def _inner_record(self, data: bytes, op: int, body: int, end: int, rec_off: int) -> None:
+        try:
+            if op == OP_SCHEMA:
+                self._add_schema(_parse_schema(_Cur(data, body, end)))
+            elif op == OP_CHANNEL:
+                self._add_channel(_parse_channel(_Cur(data, body, end)))
+            elif op == OP_MESSAGE:
+                self._problem(f"Chunk at byte {rec_off}: a Message record too short; skipped")
+            # anything else inside a chunk is not allowed by the spec: ignore it
+        except _Malformed:
+            name = _OP_NAMES.get(op, f"opcode {op:#04x}")
+            self._problem(f"Chunk at byte {rec_off}: malformed {name} record; skipped")
+
+    # -- top level -------------------------------------------------------------------
+
+    def _top_record(self, buf: bytes, op: int, body: int, end: int, rec_off: int) -> None:
+        """Every top-level record except Message and Chunk (handled inline)."""
+        try:
+            c = _Cur(buf, body, end)
+            if op == OP_SCHEMA:
+                self._add_schema(_parse_schema(c))
+            elif op == OP_CHANNEL:
+                self._add_channel(_parse_channel(c))
+            elif op == OP_MESSAGE_INDEX:
+                self.message_index_count += 1
+            elif op == OP_HEADER:
+                self.header = {"profile": c.string(), "library": c.string()}
+            elif op == OP_DATA_END:
+                self._in_summary = True
+            elif op == OP_ATTACHMENT:
+                self.attachment_count += 1
+            elif op == OP_METADATA:
+                self.metadata_count += 1
+            elif op == OP_STATISTICS:
+                self.statistics = _parse_statistics(c)
+                self.has_summary = True
+            elif op == OP_CHUNK_INDEX:
+                self.chunk_index_count += 1
+                self.has_summary = True
+            elif op == OP_ATTACHMENT_INDEX:
+                self.attachment_index_count += 1
+                self.has_summary = True
+            elif op == OP_METADATA_INDEX:
+                self.metadata_index_count += 1
+                self.has_summary = True
+            elif op == OP_SUMMARY_OFFSET:
+                pass
+            # unknown opcodes are skipped, as the spec asks
+        except _Malformed:
+            name = _OP_NAMES.get(op, f"opcode {op:#04x}")
+            self._problem(f"malformed {name} record at byte {rec_off}; skipped")
+        if self._in_summary and op in (OP_SCHEMA, OP_CHANNEL):
+            self.has_summary = True
+
+    def _run(self) -> Iterator[McapMessage]:
+        buf = b""
+        pos = 0
+        base = len(MAGIC)  # file offset (from the origin) of buf[0]
+        consumed = base
+        try:
+            if self._first is None:  # truncated inside the opening magic
+                consumed = self._pos_in_file
+                return
+            unpack_msg = _REC_MSG.unpack_from
+            unpack_hdr = _REC_HDR.unpack_from
+            new = _new_message
+            M = McapMessage
+            while True:
+                n = len(buf)
+                if pos + 31 > n:
+                    # refill, keeping the unread tail
+                    more = self._read(_BLOCK)
+                    buf = buf[pos:] + more
+                    base += pos
+                    pos = 0
+                    n = len(buf)
+                    if n < 9:
+                        rec_off = base
+                        consumed = rec_off
+                        if n == 0:
+                            self._set_truncated(rec_off, "no Footer record")
+                        else:
+                            self._set_truncated(rec_off, "cut inside a record header")
+                        return
+                if pos + 31 <= n:
+                    op, ln, cid, seq, lt, pt = unpack_msg(buf, pos)
+                else:
+                    op, ln = unpack_hdr(buf, pos)
+                body = pos + 9
+                end = body + ln
+                if end > n:
+                    rec_off = base + pos
+                    if ln > self._max_record:
+                        consumed = rec_off
+                        self._problem(
+                            f"record at byte {rec_off} claims {ln} bytes; treating the rest "
+                            "of the file as damaged"
+                        )
+                        self._set_truncated(rec_off, "a record with an impossible length")
+                        return
+                    if ln > _SKIP_THRESHOLD and op not in (
+                        OP_CHUNK,
+                        OP_MESSAGE,
+                        OP_SCHEMA,
+                        OP_CHANNEL,
+                        OP_STATISTICS,
+                        OP_HEADER,
+                        OP_FOOTER,
+                    ):
+                        # a big record we do not need (attachment, unknown): skip it
+                        missing = end - n
+                        if self._skip(missing) < missing:
+                            consumed = rec_off
+                            name = _OP_NAMES.get(op, f"opcode {op:#04x}")
+                            self._set_truncated(rec_off, f"cut inside a {name} record")
+                            return
+                        if op == OP_ATTACHMENT:
+                            self.attachment_count += 1
+                        elif op == OP_METADATA:
+                            self.metadata_count += 1
+                        buf = b""
+                        base = rec_off + 9 + ln
+                        pos = 0
+                        continue
+                    # load the whole record (and keep reading ahead)
+                    more = self._read(max(end - n, _BLOCK))
+                    buf = buf[pos:] + more
+                    base += pos
+                    pos = 0
+                    body = 9
+                    end = body + ln
+                    n = len(buf)
+                    if end > n:
+                        consumed = rec_off
+                        name = _OP_NAMES.get(op, f"opcode {op:#04x}")
+                        self._set_truncated(rec_off, f"cut inside a {name} record")
+                        if op == OP_CHUNK and not self._in_summary:
+                            data = self._partial_chunk_records(buf, body, n, rec_off)
+                            if data:
+                                yield from self._chunk_messages(data, rec_off, True)
+                        return
+                    if op == OP_MESSAGE and ln >= _MSG_FIXED:
+                        cid, seq, lt, pt = unpack_msg(buf, 0)[2:]
+                # a complete record buf[pos : end]
+                if op == OP_MESSAGE:
+                    if ln < _MSG_FIXED:
+                        self._problem(f"Message record at byte {base + pos} too short; skipped")
+                        pos = end
+                        continue
+                    t = self._targets.get(cid)
+                    if t is None and cid not in self.channels:
+                        t = self._unknown_channel(cid)
+                    pos = end
+                    if t is not None:
+                        self.message_count += 1
+                        yield new(M, (t[0], t[1], seq, lt, pt, buf[body + _MSG_FIXED : end]))
+                elif op == OP_CHUNK:
+                    rec_off = base + pos
+                    data = self._chunk_records(buf, body, end, rec_off)
+                    pos = end
+                    if data:
+                        yield from self._chunk_messages(data, rec_off, False)
+                elif op == OP_FOOTER:
+                    rec_off = base + pos
+                    try:
+                        self.footer = _parse_footer(_Cur(buf, body, end))
+                    except _Malformed:
+                        self._problem(f"malformed Footer record at byte {rec_off}")
+                    if self.footer and self.footer["summary_start"]:
+                        self.has_summary = True
+                    pos = end
+                    if n - pos < len(MAGIC):
+                        buf = buf[pos:] + self._read(len(MAGIC) - (n - pos))
+                        base += pos
+                        pos = 0
+                    tail = buf[pos : pos + len(MAGIC)]
+                    consumed = base + pos + len(tail)
+                    if tail != MAGIC:
+                        if MAGIC.startswith(tail):
+                            self._set_truncated(base + pos, "cut inside the closing magic")
+                        else:
+                            self._problem(f"bad closing magic at byte {base + pos}")
+                    return
+                else:
+                    self._top_record(buf, op, body, end, base + pos)
+                    pos = end
+                consumed = base + pos
+        except GeneratorExit:
+            self._aborted = True
+            raise
+        finally:
+            self._finish(consumed)
+
+
+def scan_mcap(
+    source: str | os.PathLike[str] | IO[bytes],
+    *,
+    topics: Iterable[str] | None = None,
+    validate_crc: bool = True,
+) -> McapScan:
+    """A :class:`McapScan` that collects problems in ``.warnings`` (no Python warnings)."""
+    return McapScan(source, topics=topics, validate_crc=validate_crc, warn=False)
+
+
+def iter_mcap(
+    source: str | os.PathLike[str] | IO[bytes],
+    *,
+    topics: Iterable[str] | None = None,
+    warn: bool = True,
+) -> McapScan:
+    """Iterate the messages of an MCAP file in file order, in bounded memory.
+
+    Returns a :class:`McapScan` (an iterator of :class:`McapMessage`); its
+    ``truncated``/``warnings`` attributes tell what went wrong. With ``warn=True``
+    each problem is also emitted as a :class:`McapWarning` when iteration ends.
+    Raises :class:`McapError` only if the input is not MCAP at all (bad magic),
+    and ``OSError`` if it cannot be opened.
+    """
+    return McapScan(source, topics=topics, warn=warn)

@@ -1,0 +1,654 @@
+"""Fast, crash-tolerant MCAP writer for the imupipe ROS 2 layout (interfaces.md §5).
+
+:class:`McapLogWriter` writes MCAP files with the ``ros2`` profile: zstd (or lz4, or no)
+compressed chunks, a message index per channel after each chunk, and a summary with
+schemas, channels, statistics, chunk indexes and summary offsets, plus a CRC-checked
+footer. Every channel has a ``ros2msg`` schema holding the full definition text with its
+dependencies (``====`` / ``MSG:`` sections, as rosbag2 writes them), so Foxglove,
+PlotJuggler and rosbags can decode ``imupipe_msgs`` without a ROS installation.
+
+Speed. ``mcap.writer.Writer.add_message`` costs about 4 µs per message in Python, which
+alone caps a writer far below the project goal. So the hot path (message records,
+message indexes, chunk framing) is built here with numpy, a whole batch of equally sized
+payloads at once; all other records are serialized by the ``mcap`` package's own record
+classes (``mcap.records``), and the output is checked against ``mcap.reader`` in the
+tests.
+
+Durability and atomic output:
+
+- Data goes to ``<path>.part`` in the same folder. :meth:`McapLogWriter.close` writes
+  the summary and footer and renames it to ``<path>`` (atomic ``os.replace``), so
+  ``<path>`` only ever holds complete files.
+- A chunk is closed and the file flushed whenever ``chunk_size`` bytes (uncompressed)
+  are pending, or at the first write after ``flush_interval_s`` seconds, or on
+  :meth:`flush`. Schemas and channels are written to the data section as they are
+  registered. So a crash (kill, power loss with ``fsync=True``) leaves ``<path>.part``
+  holding every closed chunk: a valid MCAP prefix without summary that a recovering
+  reader (imupipe's, ``mcap recover``) reads completely. Such a crash loses at most
+  the last ``flush_interval_s`` seconds.
+- An exception inside ``with McapLogWriter(...)`` (including Ctrl-C) still finishes
+  the file with everything written so far and renames it: the result is a complete,
+  indexed MCAP that is just shorter. Only if the exception interrupted a write to the
+  file itself (so the byte stream may be torn) is the file left as ``<path>.part``
+  without summary. :meth:`abort` also leaves ``<path>.part`` (``keep=False``
+  deletes it).
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import time
+import zlib
+from collections.abc import Mapping
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.writer import CompressionType
+
+from imupipe.formats import msgs
+from imupipe.formats import ros_codec as rc
+
+__all__ = ["McapLogWriter", "ros2_schema"]
+
+MAGIC = b"\x89MCAP0\r\n"
+_MSG_HEADER = 1 + 8 + 2 + 4 + 8 + 8  # opcode, length, channel, sequence, log, publish
+
+try:
+    _VERSION = version("imupipe")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    _VERSION = "0"
+LIBRARY = f"imupipe-{_VERSION}"
+
+
+def ros2_schema(msgtype: str) -> bytes:
+    """The ``ros2msg`` schema text of ``msgtype`` including its dependencies."""
+    text, _ = msgs.definition(msgtype, ros_version=2)
+    return text.encode()
+
+
+def _record_dtype(size: int) -> np.dtype:
+    return np.dtype(
+        {
+            "names": ["op", "len", "channel", "seq", "log", "pub", "data"],
+            "formats": ["u1", "<u8", "<u2", "<u4", "<u8", "<u8", ("u1", (size,))],
+            "offsets": [0, 1, 9, 11, 15, 23, 31],
+            "itemsize": _MSG_HEADER + size,
+        }
+    )
+
+
+def _compressor(compression: str | CompressionType, level: int | None):
+    if isinstance(compression, CompressionType):
+        compression = {
+            CompressionType.NONE: "",
+            CompressionType.LZ4: "lz4",
+            CompressionType.ZSTD: "zstd",
+        }[compression]
+    compression = (compression or "").lower()
+    if compression in ("", "none"):
+        return "", None
+    if compression == "zstd":
+        import zstandard
+
+        return "zstd", zstandard.ZstdCompressor(level=1 if level is None else level).compress
+    if compression == "lz4":
+        import lz4.frame
+
+        lvl = 0 if level is None else level
+        return "lz4", lambda data: lz4.frame.compress(data, compression_level=lvl)
+    raise ValueError(f"unknown MCAP chunk compression {compression!r} (zstd, lz4 or none)")
+
+
+class McapLogWriter:
+    """Write an MCAP file (ROS 2 profile) in bulk batches.
+
+    Example::
+
+        with McapLogWriter("flight.mcap") as w:
+            w.write_fields("/imu/data_raw", t_ns, {"accel": a, "gyro": g},
+                           {"accel": "g", "gyro": "deg/s"})
+            w.write_batch("/imupipe/raw", t_ns, None, raw_payloads)
+
+    Topics of :data:`imupipe.formats.ros_codec.TOPICS` are registered on first use; any
+    other topic needs :meth:`add_channel` first.
+
+    Args:
+        path: output file (written as ``<path>.part`` until :meth:`close`).
+        chunk_size: uncompressed bytes per chunk (default 1 MiB, as mcap's writer).
+        compression: ``"zstd"`` (default), ``"lz4"``, ``"none"`` or a
+            ``mcap.writer.CompressionType``.
+        compression_level: codec level. zstd default 1: ~1.6x the speed of level 3
+            (mcap's default) for ~1% larger files on IMU data. lz4 default 0.
+        flush_interval_s: close the current chunk and flush the file at the first write
+            after this many seconds (``None``: only when a chunk is full).
+        fsync: ``os.fsync`` after each flush (survives power loss, costs latency).
+        overwrite: replace an existing ``path`` (and a stale ``<path>.part``).
+        library: the header's library string.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        chunk_size: int = 1 << 20,
+        compression: str | CompressionType = "zstd",
+        compression_level: int | None = None,
+        flush_interval_s: float | None = 2.0,
+        fsync: bool = False,
+        overwrite: bool = True,
+        library: str = LIBRARY,
+        profile: str = "ros2",
+    ) -> None:
+        self.path = Path(path)
+        self.temp_path = self.path.with_name(self.path.name + ".part")
+        if chunk_size <= 0:
+            raise ValueError("chunk_size must be positive")
+        self.chunk_size = int(chunk_size)
+        self.compression, self._compress = _compressor(compression, compression_level)
+        self.flush_interval_s = flush_interval_s
+        self.fsync = fsync
+        self.overwrite = overwrite
+        self.library = library
+        self.profile = profile
+
+        self._f: BinaryIO | None = None
+        self._closed = False
+        self._torn = False  # a write to the file was interrupted: the stream may be torn
+        self._schemas: dict[int, Schema] = {}
+        self._schema_ids: dict[tuple[str, str, bytes], int] = {}
+        self._channels: dict[int, Channel] = {}
+        self._topic_channel: dict[str, int] = {}
+        self._channel_seq: dict[int, int] = {}
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        # statistics of the messages in closed chunks
+        self._counts: dict[int, int] = {}
+        self._message_count = 0
+        self._t_min: int | None = None
+        self._t_max: int | None = None
+        # pending chunk
+        self._blocks: list[bytes] = []
+        self._pending = 0
+        self._pending_msgs = 0
+        self._index: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._chunk_t_min = 0
+        self._chunk_t_max = 0
+        self._last_flush = time.monotonic()
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def open(self) -> McapLogWriter:
+        """Create ``<path>.part`` and write the MCAP header (done on first use)."""
+        if self._f is not None:
+            return self
+        if self._closed:
+            raise ValueError(f"{self.path}: writer is closed")
+        if not self.overwrite:
+            for p in (self.path, self.temp_path):
+                if p.exists():
+                    raise FileExistsError(f"{p} exists already")
+        self._f = open(self.temp_path, "wb")  # noqa: SIM115 - closed in close()/abort()
+        b = RecordBuilder()
+        Header(profile=self.profile, library=self.library).write(b)
+        self._emit(MAGIC + b.end())
+        self._last_flush = time.monotonic()
+        return self
+
+    def __enter__(self) -> McapLogWriter:
+        return self.open()
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None or not self._torn:
+            self.close()
+        else:
+            self.abort()
+
+    def close(self) -> Path:
+        """Write the last chunk, the summary and footer; rename to ``path``."""
+        if self._closed:
+            return self.path
+        self.open()
+        if self._torn:
+            self.abort()
+            raise OSError(f"{self.temp_path}: an earlier write failed; left without summary")
+        self._finish_chunk()
+        self._write_summary()
+        assert self._f is not None
+        self._f.flush()
+        if self.fsync:
+            os.fsync(self._f.fileno())
+        self._f.close()
+        self._f = None
+        self._closed = True
+        os.replace(self.temp_path, self.path)
+        return self.path
+
+    def abort(self, *, keep: bool = True) -> None:
+        """Stop without summary: keep ``<path>.part`` (all closed chunks) or delete it."""
+        if self._f is not None:
+            try:
+                if not self._torn:
+                    self._f.flush()
+            finally:
+                self._f.close()
+                self._f = None
+        self._closed = True
+        if not keep:
+            self.temp_path.unlink(missing_ok=True)
+
+    # ----------------------------------------------------------------- registration
+
+    def add_schema(self, name: str, data: bytes, encoding: str = "ros2msg") -> int:
+        """Register a schema (deduplicated); returns its id."""
+        key = (name, encoding, bytes(data))
+        if key in self._schema_ids:
+            return self._schema_ids[key]
+        self.open()
+        sid = len(self._schemas) + 1
+        schema = Schema(id=sid, name=name, encoding=encoding, data=bytes(data))
+        b = RecordBuilder()
+        schema.write(b)
+        self._emit_data_record(b.end())
+        self._schemas[sid] = schema
+        self._schema_ids[key] = sid
+        return sid
+
+    def add_channel(
+        self,
+        topic: str,
+        msgtype: str | None = None,
+        *,
+        schema: bytes | None = None,
+        message_encoding: str = "cdr",
+        metadata: Mapping[str, str] | None = None,
+    ) -> int:
+        """Register ``topic`` with ``msgtype`` (default from ``TOPICS``); returns its id.
+
+        ``schema`` defaults to the full ``ros2msg`` text from the imupipe typestore.
+        """
+        if topic in self._topic_channel:
+            cid = self._topic_channel[topic]
+            have = self._schemas[self._channels[cid].schema_id].name
+            if msgtype is not None and msgtype != have:
+                raise ValueError(f"{self.path}: topic {topic!r} already has type {have!r}")
+            return cid
+        if msgtype is None:
+            if topic not in rc.TOPICS:
+                raise KeyError(f"topic {topic!r} is not an imupipe topic; give its msgtype")
+            msgtype = rc.TOPICS[topic].msgtype
+        sid = self.add_schema(msgtype, ros2_schema(msgtype) if schema is None else schema)
+        cid = len(self._channels) + 1
+        channel = Channel(
+            id=cid,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=sid,
+            metadata=dict(metadata or {}),
+        )
+        b = RecordBuilder()
+        channel.write(b)
+        self._emit_data_record(b.end())
+        self._channels[cid] = channel
+        self._topic_channel[topic] = cid
+        self._channel_seq[cid] = 0
+        self._counts[cid] = 0
+        return cid
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Write an MCAP metadata record (indexed in the summary)."""
+        self.open()
+        self._finish_chunk()
+        assert self._f is not None
+        b = RecordBuilder()
+        Metadata(name=name, metadata=dict(data)).write(b)
+        rec = b.end()
+        offset = self._f.tell()
+        self._emit(rec)
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=len(rec), name=name))
+
+    # ---------------------------------------------------------------------- writing
+
+    def write(
+        self,
+        topic: str,
+        log_time_ns: int,
+        payload: bytes,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Write one message (convenience; prefer :meth:`write_batch`)."""
+        self.write_batch(
+            topic,
+            np.array([log_time_ns], dtype=np.int64),
+            None if publish_time_ns is None else np.array([publish_time_ns], dtype=np.int64),
+            [payload],
+        )
+
+    def write_fields(
+        self,
+        topic: str,
+        t_ns: Any,
+        fields: Mapping[str, Any],
+        units: Mapping[str, str] | None = None,
+        *,
+        log_time_ns: Any = None,
+        frame_id: str = rc.DEFAULT_FRAME_ID,
+    ) -> None:
+        """Encode imupipe fields for ``topic`` (``ros_codec.encode``) and write them.
+
+        Header stamp and publish time are ``t_ns``; log time is ``log_time_ns``
+        (default ``t_ns``).
+        """
+        msgtype = self._msgtype(topic)
+        rows = rc.encode(topic, t_ns, fields, units, frame_id=frame_id, msgtype=msgtype)
+        t = np.asarray(t_ns, dtype=np.int64)
+        self.write_batch(topic, t if log_time_ns is None else log_time_ns, t, rows)
+
+    def _msgtype(self, topic: str) -> str | None:
+        cid = self._topic_channel.get(topic)
+        return None if cid is None else self._schemas[self._channels[cid].schema_id].name
+
+    def write_batch(
+        self, topic: str, log_time_ns: Any, publish_time_ns: Any, payloads: Any
+    ) -> None:
+        """Write n messages of ``topic``.
+
+        Args:
+            log_time_ns: (n,) int log times.
+            publish_time_ns: (n,) int publish times, or None (= log times).
+            payloads: the serialized messages: a structured array from
+                ``ros_codec.encode``, an (n, size) uint8 array, or a sequence of
+                bytes-like (equal sizes take the vectorised path).
+        """
+        cid = self._topic_channel.get(topic) or self.add_channel(topic)
+        log = np.asarray(log_time_ns, dtype=np.int64).reshape(-1)
+        n = log.shape[0]
+        pub = log if publish_time_ns is None else np.asarray(publish_time_ns, dtype=np.int64)
+        pub = pub.reshape(-1)
+        if pub.shape[0] != n:
+            raise ValueError("log_time_ns and publish_time_ns differ in length")
+        if n == 0:
+            return
+        if log.min() < 0 or pub.min() < 0:
+            raise ValueError("MCAP times must be non-negative")
+        mat = rc.as_payload_matrix(payloads)
+        if mat is not None and mat.shape[0] != n:
+            raise ValueError(f"{mat.shape[0]} payloads for {n} times")
+        if mat is None and len(payloads) != n:
+            raise ValueError(f"{len(payloads)} payloads for {n} times")
+        self.open()
+
+        # An exception (Ctrl-C) in here puts the pending chunk back to a consistent
+        # state, so that close() still writes a valid file.
+        snapshot = self._snapshot()
+        try:
+            seq0 = self._channel_seq[cid]
+            start = 0
+            while start < n:
+                if mat is not None:
+                    rec_size = _MSG_HEADER + mat.shape[1]
+                    room = max(self.chunk_size - self._pending, 1)
+                    stop = min(n, start + -(-room // rec_size))
+                    self._add_fixed(cid, seq0, start, stop, log, pub, mat)
+                else:
+                    stop = self._add_variable(cid, seq0, start, log, pub, payloads)
+                start = stop
+                if self._pending >= self.chunk_size:
+                    self._finish_chunk()
+                    self._flush_stream()
+            self._channel_seq[cid] = (seq0 + n) & 0xFFFFFFFF
+        except BaseException:
+            self._restore(snapshot)
+            raise
+        if (
+            self.flush_interval_s is not None
+            and time.monotonic() - self._last_flush >= self.flush_interval_s
+        ):
+            self.flush()
+
+    def _snapshot(self) -> tuple:
+        return (
+            len(self._chunk_indexes),
+            list(self._blocks),
+            self._pending,
+            self._pending_msgs,
+            {k: list(v) for k, v in self._index.items()},
+            self._chunk_t_min,
+            self._chunk_t_max,
+        )
+
+    def _restore(self, snapshot: tuple) -> None:
+        if snapshot[0] != len(self._chunk_indexes):
+            # chunks were closed since: what is pending is a tail of the failed batch
+            snapshot = (0, [], 0, 0, {}, 0, 0)
+        (
+            _,
+            self._blocks,
+            self._pending,
+            self._pending_msgs,
+            self._index,
+            self._chunk_t_min,
+            self._chunk_t_max,
+        ) = snapshot
+
+    def _add_block(self, cid: int, block: bytes, log: np.ndarray, offsets: np.ndarray) -> None:
+        lo, hi = int(log.min()), int(log.max())
+        if self._pending_msgs == 0:
+            self._chunk_t_min, self._chunk_t_max = lo, hi
+        else:
+            self._chunk_t_min = min(self._chunk_t_min, lo)
+            self._chunk_t_max = max(self._chunk_t_max, hi)
+        self._index.setdefault(cid, []).append((log, offsets + self._pending))
+        self._blocks.append(block)
+        self._pending += len(block)
+        self._pending_msgs += len(log)
+
+    def _add_fixed(self, cid, seq0, start, stop, log, pub, mat) -> None:
+        k = stop - start
+        size = mat.shape[1]
+        recs = np.empty(k, dtype=_record_dtype(size))
+        recs["op"] = Opcode.MESSAGE
+        recs["len"] = _MSG_HEADER - 9 + size
+        recs["channel"] = cid
+        recs["seq"] = (np.arange(start, stop, dtype=np.int64) + seq0) & 0xFFFFFFFF
+        recs["log"] = log[start:stop]
+        recs["pub"] = pub[start:stop]
+        recs["data"] = mat[start:stop]
+        offsets = np.arange(k, dtype=np.uint64) * np.uint64(_MSG_HEADER + size)
+        self._add_block(cid, recs.tobytes(), log[start:stop], offsets)
+
+    def _add_variable(self, cid, seq0, start, log, pub, payloads) -> int:
+        parts: list[bytes] = []
+        offsets: list[int] = []
+        pos = 0
+        n = len(payloads)
+        stop = start
+        pack = struct.Struct("<BQHIQQ").pack
+        while stop < n and self._pending + pos < self.chunk_size:
+            data = bytes(payloads[stop])
+            offsets.append(pos)
+            rec = pack(
+                Opcode.MESSAGE,
+                _MSG_HEADER - 9 + len(data),
+                cid,
+                (seq0 + stop) & 0xFFFFFFFF,
+                int(log[stop]),
+                int(pub[stop]),
+            )
+            parts.append(rec)
+            parts.append(data)
+            pos += len(rec) + len(data)
+            stop += 1
+        self._add_block(cid, b"".join(parts), log[start:stop], np.asarray(offsets, dtype=np.uint64))
+        return stop
+
+    def flush(self) -> None:
+        """Close the current chunk and flush the file (a crash now loses nothing)."""
+        if self._f is None:
+            return
+        self._finish_chunk()
+        self._flush_stream()
+
+    def _flush_stream(self) -> None:
+        assert self._f is not None
+        self._f.flush()
+        if self.fsync:
+            os.fsync(self._f.fileno())
+        self._last_flush = time.monotonic()
+
+    # ------------------------------------------------------------------- internals
+
+    def _emit(self, data: bytes) -> None:
+        assert self._f is not None
+        self._torn = True  # stays set if the write is interrupted
+        self._f.write(data)
+        self._torn = False
+
+    def _emit_data_record(self, rec: bytes) -> None:
+        # schema/channel records go to the data section between chunks
+        self._finish_chunk()
+        self._emit(rec)
+
+    def _finish_chunk(self) -> None:
+        if self._pending_msgs == 0:
+            return
+        assert self._f is not None
+        data = b"".join(self._blocks)
+        crc = zlib.crc32(data)
+        comp = self._compress(data) if self._compress else data
+        cname = self.compression.encode()
+        head = struct.pack(
+            "<BQQQQI",
+            Opcode.CHUNK,
+            8 + 8 + 8 + 4 + 4 + len(cname) + 8 + len(comp),
+            self._chunk_t_min,
+            self._chunk_t_max,
+            len(data),
+            crc,
+        ) + struct.pack(f"<I{len(cname)}sQ", len(cname), cname, len(comp))
+        # message indexes, one per channel, sorted by log time
+        idx_parts: list[bytes] = []
+        idx_offsets: dict[int, int] = {}
+        chunk_start = self._f.tell()
+        chunk_len = len(head) + len(comp)
+        pos = chunk_start + chunk_len
+        for cid, pieces in self._index.items():
+            t = np.concatenate([p[0] for p in pieces]).astype(np.uint64)
+            o = np.concatenate([p[1] for p in pieces]).astype(np.uint64)
+            order = np.argsort(t, kind="stable")
+            pairs = np.empty((len(t), 2), dtype="<u8")
+            pairs[:, 0] = t[order]
+            pairs[:, 1] = o[order]
+            body = pairs.tobytes()
+            rec = struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 2 + 4 + len(body), cid, len(body))
+            idx_offsets[cid] = pos
+            idx_parts.append(rec)
+            idx_parts.append(body)
+            pos += len(rec) + len(body)
+        self._torn = True  # until the chunk is written *and* indexed
+        self._f.write(b"".join([head, comp, *idx_parts]))
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=self._chunk_t_min,
+                message_end_time=self._chunk_t_max,
+                chunk_start_offset=chunk_start,
+                chunk_length=chunk_len,
+                message_index_offsets=idx_offsets,
+                message_index_length=pos - chunk_start - chunk_len,
+                compression=self.compression,
+                compressed_size=len(comp),
+                uncompressed_size=len(data),
+            )
+        )
+        for cid, pieces in self._index.items():
+            self._counts[cid] += sum(len(p[0]) for p in pieces)
+        self._message_count += self._pending_msgs
+        lo, hi = self._chunk_t_min, self._chunk_t_max
+        self._t_min = lo if self._t_min is None else min(self._t_min, lo)
+        self._t_max = hi if self._t_max is None else max(self._t_max, hi)
+        self._blocks = []
+        self._pending = 0
+        self._pending_msgs = 0
+        self._index = {}
+        self._torn = False
+
+    def _write_summary(self) -> None:
+        assert self._f is not None
+        b = RecordBuilder()
+        DataEnd(data_section_crc=0).write(b)
+        self._emit(b.end())
+        summary_start = self._f.tell()
+        s = RecordBuilder()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: int, records: list) -> None:
+            if not records:
+                return
+            g0 = s.count
+            for r in records:
+                r.write(s)
+            offsets.append(SummaryOffset(opcode, summary_start + g0, s.count - g0))
+
+        group(Opcode.SCHEMA, list(self._schemas.values()))
+        group(Opcode.CHANNEL, list(self._channels.values()))
+        group(
+            Opcode.STATISTICS,
+            [
+                Statistics(
+                    attachment_count=0,
+                    channel_count=len(self._channels),
+                    channel_message_counts=dict(self._counts),
+                    chunk_count=len(self._chunk_indexes),
+                    message_count=self._message_count,
+                    message_end_time=self._t_max or 0,
+                    message_start_time=self._t_min or 0,
+                    metadata_count=len(self._metadata_indexes),
+                    schema_count=len(self._schemas),
+                )
+            ],
+        )
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        summary_offset_start = summary_start + s.count
+        for o in offsets:
+            o.write(s)
+        summary = s.end()
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(
+            struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start), crc
+        )
+        f = RecordBuilder()
+        Footer(
+            summary_start=summary_start,
+            summary_offset_start=summary_offset_start,
+            summary_crc=crc,
+        ).write(f)
+        self._emit(summary + f.end() + MAGIC)
+
+    # ------------------------------------------------------------------ inspection
+
+    @property
+    def message_count(self) -> int:
+        """Messages written so far (closed chunks and the pending one)."""
+        return self._message_count + self._pending_msgs
+
+    @property
+    def channels(self) -> dict[str, int]:
+        """topic -> channel id."""
+        return dict(self._topic_channel)
