@@ -1,0 +1,131 @@
+"""Per-field, per-axis affine maps of the ``scale``, ``offset`` and ``axis_sign`` stages
+(algorithm.md §4.1), vectorised over ``(n, 3)`` columns (or ``(n,)`` for ``temp``).
+
+Stage order and what each does with the ``arduimu_v3`` preset:
+
+=========  =====================================================================
+scale      accel ``raw / lsb_per_unit`` [g]; gyro ``raw / 131`` [deg/s];
+           mag ``gain · raw / mag_ref`` [au] (HMC5883L z factor 1.16/1.08 folded
+           into the z gain); temp ``raw / 340 + 36.53`` [degC]
+offset     accel ``− offset_lsb / lsb_per_g`` [g]; gyro ``− mean of the first 200
+           samples`` [deg/s], applied to every sample incl. those 200;
+           mag ``− offset`` [au] (z offset × 1.16/1.08)
+axis_sign  gyro (+1, +1, +1), accel (+1, +1, +1), mag (−1, −1, +1)
+=========  =====================================================================
+
+Every step is linear, so this equals the firmware's
+``(raw − offset)·4096/scale`` (accel, up to the constant factor 4096 that the DCM does
+not see) and ``(gain·raw/ref − offset)·sign·1.16/1.08`` (mag), up to float64 rounding
+(about 1e-16 relative).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = [
+    "MeanOffsetEstimator",
+    "apply_axis_sign",
+    "mag_ref_ok",
+    "scale_affine",
+    "scale_by",
+    "scale_with_ref",
+    "subtract_offset",
+]
+
+
+def scale_by(raw, lsb_per_unit) -> np.ndarray:
+    """``raw / lsb_per_unit`` (per axis if ``lsb_per_unit`` has 3 entries)."""
+    return np.asarray(raw, dtype=np.float64) / np.asarray(lsb_per_unit, dtype=np.float64)
+
+
+def scale_affine(raw, lsb_per_unit, intercept=0.0) -> np.ndarray:
+    """``raw / lsb_per_unit + intercept`` (the MPU-6000 temperature: ``/340 + 36.53``)."""
+    return scale_by(raw, lsb_per_unit) + np.asarray(intercept, dtype=np.float64)
+
+
+def scale_with_ref(raw, ref, gain) -> np.ndarray:
+    """``gain · raw / ref``, evaluated as ``(gain·raw)/ref`` like the firmware
+    (HMC5883L: ``ref`` is the self-test reading ``mag_ref``). A zero ``ref`` gives
+    inf/NaN, which the DCM stages treat as a bad magnetometer sample."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (np.asarray(gain, dtype=np.float64) * np.asarray(raw, dtype=np.float64)) / (
+            np.asarray(ref, dtype=np.float64)
+        )
+
+
+def subtract_offset(x, offset) -> np.ndarray:
+    """``x − offset`` (offset in the field's units at this point of the pipeline)."""
+    return np.asarray(x, dtype=np.float64) - np.asarray(offset, dtype=np.float64)
+
+
+def apply_axis_sign(x, sign) -> np.ndarray:
+    """``x · sign``, ``sign`` a ±1 per axis."""
+    s = np.asarray(sign, dtype=np.float64)
+    if not np.all((s == 1.0) | (s == -1.0)):
+        raise ValueError(f"axis signs must be +1 or -1, got {sign!r}")
+    return np.asarray(x, dtype=np.float64) * s
+
+
+def mag_ref_ok(mag_ref, limits=(679.15, 1607.05)) -> np.ndarray:
+    """HMC5883L self-test check per sample: every ``mag_ref`` axis strictly inside
+    ``limits`` (the thesis's Min_Lim/Max_Lim). ``(n, 3)`` → ``(n,)`` bool; ``(3,)`` →
+    bool."""
+    lo, hi = float(limits[0]), float(limits[1])
+    r = np.asarray(mag_ref, dtype=np.float64)
+    ok = (r > lo) & (r < hi)
+    return ok.all(axis=-1)
+
+
+class MeanOffsetEstimator:
+    """Resumable start-up offset: the mean of the first ``samples`` samples of a stream.
+
+    Feed batches with :meth:`update`; once :attr:`ready`, :attr:`offset` is the mean and
+    must be applied to every sample, the first ``samples`` included (so a streaming stage
+    holds those back until the window is complete). The sum is taken sample by sample in
+    stream order, so it does not depend on the batch split. Rows with a non-finite value
+    are left out of the mean (``used`` counts the rows that went in) but still count
+    towards the window. If none was usable the offset is 0 and :attr:`used` is 0.
+
+    The firmware divides the 200-sample sum by 201 (a loop-counter slip,
+    ``mag_offset[i]/(i+1)`` after the loop); this is the true mean. ``divisor`` overrides
+    the divisor for firmware emulation (``divisor=201``).
+    """
+
+    def __init__(self, samples: int = 200, width: int = 3, divisor: int | None = None) -> None:
+        if int(samples) != samples or samples < 1:
+            raise ValueError(f"offset samples must be a positive integer, got {samples!r}")
+        self.samples = int(samples)
+        self.width = int(width)
+        self.divisor = divisor
+        self.seen = 0
+        self.used = 0
+        self._sum = [0.0] * self.width
+        self.offset: np.ndarray | None = None
+
+    @property
+    def ready(self) -> bool:
+        return self.offset is not None
+
+    def update(self, x) -> int:
+        """Consume rows of ``x`` (``(n, width)``) until the window is full; returns how
+        many rows of this batch belonged to the window."""
+        if self.ready:
+            return 0
+        rows = np.asarray(x, dtype=np.float64).reshape(-1, self.width)
+        take = min(len(rows), self.samples - self.seen)
+        for row in rows[:take].tolist():
+            if all(math.isfinite(v) for v in row):
+                for c in range(self.width):
+                    self._sum[c] = self._sum[c] + row[c]
+                self.used += 1
+        self.seen += take
+        if self.seen >= self.samples:
+            if self.used == 0:
+                self.offset = np.zeros(self.width)
+            else:
+                div = float(self.divisor if self.divisor is not None else self.used)
+                self.offset = np.array([v / div for v in self._sum], dtype=np.float64)
+        return take
