@@ -205,9 +205,7 @@ def _check_inputs(
             ok = False
             continue
         cls = classes.get(n.id)
-        limit = getattr(cls, "max_inputs", 1) if cls else None
-        if n.kind == "stage" and cls is not None:
-            limit = getattr(cls, "max_inputs", 1)
+        limit = cls.max_inputs if cls is not None else None
         if limit is not None and len(n.inputs) > limit:
             problems.append(
                 spec.diag(

@@ -16,7 +16,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from imupipe.errors import ImupipeError, Interrupted, NodeError
+from imupipe.errors import Interrupted, NodeError
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import BuiltGraph
 from imupipe.pipeline.plugin import Sink, Stage
@@ -52,19 +52,17 @@ class Executor:
     def run(self) -> RunReport:
         report = RunReport()
         start = time.perf_counter()
-        opened: list[str] = []
         error: BaseException | None = None
         try:
             for node_id, sink in self.graph.sinks().items():
                 self._call(node_id, sink.open)
-                opened.append(node_id)
             report.samples = self._pump()
         except KeyboardInterrupt:
             report.interrupted = True
         except BaseException as exc:
             error = exc
         finally:
-            close_error = self._close(opened)
+            close_error = self._close()
             if self.progress is not None:
                 self.progress.close()
             report.seconds = time.perf_counter() - start
@@ -128,7 +126,7 @@ class Executor:
         except Exception as exc:
             raise NodeError(node_id, exc) from exc
 
-    def _close(self, opened: list[str]) -> BaseException | None:
+    def _close(self) -> BaseException | None:
         """Close every sink first (flush and finalise), then the other nodes.
 
         ``close`` is called on every node exactly once, even on nodes whose
@@ -153,4 +151,4 @@ def run_graph(
     return Executor(graph, batch_size=batch_size, progress=progress).run()
 
 
-__all__ = ["DEFAULT_BATCH_SIZE", "Executor", "ImupipeError", "RunReport", "run_graph"]
+__all__ = ["DEFAULT_BATCH_SIZE", "Executor", "RunReport", "run_graph"]

@@ -110,6 +110,8 @@ class Source(Plugin):
 
 class Stage(Plugin):
     kind: ClassVar[Kind] = "stage"
+    #: Built-in stages take exactly one input; a plugin stage may take more.
+    max_inputs: ClassVar[int | None] = 1
 
     def required_fields(self) -> Mapping[str, tuple[str, ...]]:
         """What this instance needs; defaults to the class's ``needs``."""
