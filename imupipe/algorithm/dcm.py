@@ -42,6 +42,8 @@ Bad input (the kernel never raises on data and never writes NaN into a DCM):
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import importlib.util
 import math
 import os
@@ -51,13 +53,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = [
+    "AUTO_NUMBA_MIN_SAMPLES",
     "COUNTER_NAMES",
     "DEFAULT_WEIGHTS",
     "MAG_PARALLEL_TOL",
     "InitAccumulator",
     "ThesisState",
+    "auto_backend",
+    "expected_samples",
     "initial_dcm",
+    "jit_kernel",
     "numba_available",
+    "numba_started",
     "propagate_thesis",
     "resolve_backend",
     "run_thesis",
@@ -113,6 +120,12 @@ def resolve_backend(backend: str = "auto") -> str:
     return "numba" if numba_available() else "python"
 
 
+#: Under ``backend="auto"``, streams shorter than this many samples run on the Python
+#: kernels unless numba is already running in the process. Starting numba (importing it
+#: and loading the cached machine code: about 1 s and 120 MB of memory) costs more than
+#: it saves on a short run; the numbers are identical either way.
+AUTO_NUMBA_MIN_SAMPLES = 50_000
+
 _JITTED: dict = {}
 
 
@@ -123,9 +136,73 @@ def _jit(func):
     if compiled is None:
         import numba
 
-        compiled = numba.njit(cache=True, nogil=True, error_model="numpy")(func)
+        opts = {"nogil": True, "error_model": "numpy"}
+        try:
+            compiled = numba.njit(cache=True, **opts)(func)
+        except RuntimeError:
+            # No writable cache directory: numba tries __pycache__ beside the source and
+            # then the user's cache folder (both read-only, e.g. a system-wide install
+            # run by a user without a home). Cache in the temporary folder instead, or
+            # at worst compile in every process.
+            try:
+                numba.config.CACHE_DIR = _tmp_cache_dir()
+                compiled = numba.njit(cache=True, **opts)(func)
+            except (OSError, RuntimeError):
+                compiled = numba.njit(**opts)(func)
         _JITTED[func] = compiled
     return compiled
+
+
+def jit_kernel(func):
+    """The numba-compiled ``func`` (public name of :func:`_jit`, for the other modules)."""
+    return _jit(func)
+
+
+def numba_started() -> bool:
+    """True once a numba kernel was requested in this process (its start-up is paid)."""
+    return bool(_JITTED)
+
+
+_EXPECTED: contextvars.ContextVar[int | None] = contextvars.ContextVar(
+    "imupipe_expected_samples", default=None
+)
+
+
+@contextlib.contextmanager
+def expected_samples(n: int | None):
+    """Within this block, :func:`auto_backend` takes ``n`` as the stream's expected
+    length (the executor sets it from the sources' ``total_hint()``)."""
+    token = _EXPECTED.set(n)
+    try:
+        yield
+    finally:
+        _EXPECTED.reset(token)
+
+
+def auto_backend(backend: str = "auto", *, expected: int | None = None, seen: int = 0) -> str:
+    """The backend for a stream: ``backend`` resolved as :func:`resolve_backend` does, but
+    ``"auto"`` keeps to ``"python"`` while the stream is short, i.e. while neither the
+    ``expected`` length (default: the one set by :func:`expected_samples`) nor the
+    samples ``seen`` so far (this batch included) reach :data:`AUTO_NUMBA_MIN_SAMPLES`,
+    unless numba already runs in this process. Both backends give identical numbers,
+    so a stream may switch between batches."""
+    which = resolve_backend(backend)
+    if backend != "auto" or which == "python" or numba_started():
+        return which
+    if expected is None:
+        expected = _EXPECTED.get()
+    if max(expected or 0, seen) >= AUTO_NUMBA_MIN_SAMPLES:
+        return "numba"
+    return "python"
+
+
+def _tmp_cache_dir() -> str:
+    import tempfile
+
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    path = os.path.join(tempfile.gettempdir(), f"imupipe-numba-{uid}")
+    os.makedirs(path, mode=0o700, exist_ok=True)
+    return path
 
 
 # --------------------------------------------------------------------------- helpers
@@ -223,11 +300,47 @@ class InitAccumulator:
             return out
         a = np.asarray(accel, dtype=np.float64).reshape(n, 3)
         m = np.asarray(mag, dtype=np.float64).reshape(n, 3)
-        alist = a.tolist()
-        mlist = m.tolist()
-        for i in range(n):
+        start = 0
+        need = self.samples - self.count
+        if need > 0:
+            # The window's rows of this batch at once: np.add.accumulate adds in stream
+            # order, so the sums are the sample-by-sample ones, bit for bit.
+            k = min(n, need)
+            for rows, total, what in (
+                (a[:k], self.accel_sum, "accel"),
+                (m[:k], self.mag_sum, "mag"),
+            ):
+                with np.errstate(over="ignore", invalid="ignore"):
+                    n2 = rows[:, 0] * rows[:, 0] + rows[:, 1] * rows[:, 1] + rows[:, 2] * rows[:, 2]
+                ok = (n2 > 0.0) & np.isfinite(n2)
+                if ok.any():
+                    seq = np.concatenate([np.array([total]), rows[ok]])
+                    total[:] = np.add.accumulate(seq, axis=0)[-1].tolist()
+                bad = int(k - np.count_nonzero(ok))
+                if what == "accel":
+                    self.skipped_accel += bad
+                else:
+                    self.skipped_mag += bad
+            self.count += k
+            if self.count < self.samples:
+                return out
+            try:
+                dcm0 = initial_dcm(self.accel_sum, self.mag_sum)
+            except ValueError:
+                self.extended += 1
+                start = k  # extend the window sample by sample
+            else:
+                self.dcm0 = dcm0
+                self.t0_ns = int(t[k - 1])
+                self.index = self.count - 1
+                out[k - 1] = dcm0
+                self.count += n - k
+                return out
+        alist = a[start:].tolist()
+        mlist = m[start:].tolist()
+        for j, i in enumerate(range(start, n)):
             self.count += 1
-            ax, ay, az = alist[i]
+            ax, ay, az = alist[j]
             if _valid_vector(ax, ay, az):
                 s = self.accel_sum
                 s[0] = ax + s[0]
@@ -235,7 +348,7 @@ class InitAccumulator:
                 s[2] = az + s[2]
             else:
                 self.skipped_accel += 1
-            mx, my, mz = mlist[i]
+            mx, my, mz = mlist[j]
             if _valid_vector(mx, my, mz):
                 s = self.mag_sum
                 s[0] = mx + s[0]

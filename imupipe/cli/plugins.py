@@ -11,7 +11,9 @@ from imupipe.errors import ConfigError
 from imupipe.pipeline.params import describe_params
 from imupipe.registry import load_registry
 
-app = typer.Typer(help="List plugins, or show one plugin's parameters.")
+app = typer.Typer(
+    help="List plugins, or show one plugin's parameters.\n\nExample: imupipe plugins --all"
+)
 
 
 def _table(rows: list[list[str]]) -> str:

@@ -8,6 +8,7 @@ All problems are collected and raised together as one :class:`GraphError`.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -327,8 +328,9 @@ def _negotiate(
                 node.accept({u: schemas[u] for u, _ in ups})
         except SchemaMismatch as exc:
             pos = n.inputs[0][1] if len(ups) == 1 else n.inputs_pos
-            up_names = ", ".join(f"'{u}'" for u, _ in ups)
-            message = str(exc).replace("its input", f"its input {up_names}")
+            message = str(exc)
+            if len(ups) == 1:  # name the upstream node in require_fields' wording
+                message = re.sub(r"\bits input\b(?!s)", f"its input '{ups[0][0]}'", message)
             if exc.param:
                 pos = n.where((exc.param,))
             problems.append(spec.diag(pos, f"{_label(n)}: {message}"))

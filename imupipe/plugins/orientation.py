@@ -8,8 +8,9 @@ import numpy as np
 from pydantic import Field as P
 
 from imupipe.algorithm.angles import formula1, formula2
-from imupipe.algorithm.dcm import InitAccumulator, ThesisState, propagate_thesis
+from imupipe.algorithm.dcm import InitAccumulator, ThesisState, auto_backend, propagate_thesis
 from imupipe.algorithm.declination import add_declination_to_yaw
+from imupipe.algorithm.robust import RobustState, propagate_robust
 from imupipe.errors import DataError
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
@@ -17,6 +18,7 @@ from imupipe.pipeline.params import Params
 from imupipe.pipeline.plugin import Stage
 from imupipe.pipeline.schema import Field, Schema
 from imupipe.plugins._common import as_float, orientation_mask
+from imupipe.plugins._robust_params import RobustOptions, to_kernel
 
 DCM = Field("dcm", (3, 3), "1")
 ANGLES = Field("angles", (3,), "deg")
@@ -79,8 +81,14 @@ class Weights(Params):
 
 class PropagateParams(Params):
     preset: str | None = P(None, description="take mode and weights from a preset")
-    mode: Literal["thesis"] = P(
-        "thesis", description="thesis: the firmware's algorithm (no re-orthogonalisation)"
+    mode: Literal["thesis", "robust"] = P(
+        "thesis",
+        description="thesis: the firmware's algorithm, bit for bit (no re-orthogonalisation); "
+        "robust: rate-independent gains, exact rotation, re-orthonormalisation, gyro-bias "
+        "tracking, accel/mag disturbance gating (docs/accuracy.md)",
+    )
+    robust: RobustOptions | None = P(
+        None, description="robust-mode parameters (time constants in s); defaults if omitted"
     )
     weights: Weights = P(default_factory=Weights, description="gyro/accel/mag weights")
     max_gap_s: float = P(
@@ -88,10 +96,13 @@ class PropagateParams(Params):
     )
     dt_mode: Literal["exact", "float_ms"] = P(
         "exact",
-        description="exact: dt from integer ns; float_ms: the firmware's float ms clock",
+        description="thesis mode: exact: dt from integer ns; float_ms: the firmware's float ms "
+        "clock",
     )
     backend: Literal["auto", "numba", "python"] = P(
-        "auto", description="kernel: numba (fast) or pure Python; identical numbers"
+        "auto",
+        description="kernel: numba (fast) or pure Python, identical numbers; auto: numba "
+        "unless the stream is short (under 50,000 samples), where its start-up costs more",
     )
 
 
@@ -102,18 +113,30 @@ class Propagate(Stage):
 
     Bad input never crashes or puts NaN into the DCM: a zero or NaN accel (free fall) or
     mag (dead magnetometer) skips that correction for the sample; ``dt ≤ 0`` or a gap
-    longer than ``max_gap_s`` skips the gyro step. Each case is counted (run summary)."""
+    longer than ``max_gap_s`` skips the gyro step. Each case is counted (run summary).
+
+    ``mode: robust`` is a separate, named improvement beyond the thesis (the thesis mode
+    is untouched): the same DCM idea with time constants in seconds, an exact Rodrigues
+    step, re-orthonormalisation of I against K, online gyro-bias estimation, and
+    down-weighting of accel/mag corrections under linear acceleration or magnetic
+    disturbance. ``weights`` and ``dt_mode`` apply to thesis mode only."""
 
     name = "propagate"
-    summary = "Weighted gyro/accel/mag DCM propagation (mode: thesis)"
+    summary = "Weighted gyro/accel/mag DCM propagation (mode: thesis or robust)"
     Params = PropagateParams
     needs = {"gyro": PHYSICAL_GYRO, "accel": PHYSICAL_ACCEL, "mag": PHYSICAL_MAG, "dcm": ()}
     adds = {"dcm": "1"}
 
     def __init__(self, params: PropagateParams, ctx):
         super().__init__(params, ctx)
-        self.state = ThesisState()
+        self.robust = params.mode == "robust"
+        if self.robust:
+            self.kernel_params = to_kernel(params.robust, max_gap_s=params.max_gap_s)
+            self.state = RobustState()
+        else:
+            self.state = ThesisState()
         self.gyro_unit = "rad/s"
+        self.seen = 0
 
     def output_schema(self, schema: Schema) -> Schema:
         self.gyro_unit = schema["gyro"].unit
@@ -121,7 +144,22 @@ class Propagate(Stage):
 
     def process(self, batch: Batch) -> Batch:
         p = self.params
+        self.seen += len(batch)
+        backend = auto_backend(p.backend, seen=self.seen)
         seed = None if self.state.initialised else as_float(batch, "dcm")
+        if self.robust:
+            dcm, self.state = propagate_robust(
+                self.state,
+                batch.t_ns,
+                as_float(batch, "gyro"),
+                as_float(batch, "accel"),
+                as_float(batch, "mag"),
+                self.kernel_params,
+                gyro_unit=self.gyro_unit,
+                seed=seed,
+                backend=backend,
+            )
+            return batch.with_columns({"dcm": dcm}, {"dcm": orientation_mask(dcm)})
         dcm, self.state = propagate_thesis(
             self.state,
             batch.t_ns,
@@ -133,7 +171,7 @@ class Propagate(Stage):
             max_gap_s=p.max_gap_s,
             dt_mode=p.dt_mode,
             seed=seed,
-            backend=p.backend,
+            backend=backend,
         )
         return batch.with_columns({"dcm": dcm}, {"dcm": orientation_mask(dcm)})
 
@@ -162,6 +200,7 @@ class Angles(Stage):
     def __init__(self, params: AnglesParams, ctx):
         super().__init__(params, ctx)
         self.yaw_offset = 0.0
+        self.seen = 0
 
     def output_schema(self, schema: Schema) -> Schema:
         self.yaw_offset = float(schema.metadata.get("yaw_declination_deg", 0.0))
@@ -171,10 +210,12 @@ class Angles(Stage):
     def process(self, batch: Batch) -> Batch:
         dcm = as_float(batch, "dcm")
         mask = orientation_mask(dcm)
+        self.seen += len(batch)
+        backend = auto_backend(seen=self.seen)
         cols: dict[str, np.ndarray] = {}
         for name, k, fn in (("angles", 1, formula1), ("angles2", 2, formula2)):
             if k in self.params.formulas:
-                a = fn(dcm)
+                a = fn(dcm, backend=backend)
                 if self.yaw_offset:
                     a = add_declination_to_yaw(a, self.yaw_offset)
                 cols[name] = a
