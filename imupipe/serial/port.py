@@ -186,6 +186,9 @@ class SerialReader:
     ``baud=None`` uses the dialect's firmware rate (115200 for raw/thesis/auto, 38400
     for the stock dialects). ``dialect_kwargs`` go to the parser (e.g.
     ``decimal_text_threshold``). ``serial_kwargs`` go to ``serial_for_url``.
+    ``heartbeat_s``: yield an empty chunk when nothing was yielded for that long (while
+    waiting for data or for a reconnect), so a single-threaded consumer that polls
+    several sources in turn is never blocked by a silent board.
     """
 
     def __init__(
@@ -204,6 +207,7 @@ class SerialReader:
         nominal_period_ns: int = 20_000_000,
         read_size: int = 1 << 16,
         on_event: Callable[[str, dict], None] | None = None,
+        heartbeat_s: float | None = None,
         logger: logging.Logger | None = None,
         dialect_kwargs: dict | None = None,
         serial_kwargs: dict | None = None,
@@ -221,6 +225,8 @@ class SerialReader:
         self.max_chunk = max_chunk
         self.read_size = read_size
         self.on_event = on_event
+        self.heartbeat_s = heartbeat_s
+        self._last_yield = 0.0
         self.log = logger or log
         self.serial_kwargs = dict(serial_kwargs or {})
         self.stats = ReaderStats()
@@ -371,6 +377,7 @@ class SerialReader:
         self._last_sample_at = time.monotonic()
 
     def _take(self) -> SampleChunk:
+        self._last_yield = time.monotonic()
         if not self._pending:
             return self.parser.empty()
         out = SampleChunk.concat(self._pending)
@@ -404,8 +411,28 @@ class SerialReader:
             f"(baud per dialect: {expect}); also check the cable and that the board is powered"
         )
 
-    def _wait_reconnect(self, err: BaseException) -> bool:
-        """Back-off loop; True when reconnected, False when stopped."""
+    def _beat_due(self) -> bool:
+        if self.heartbeat_s is None or time.monotonic() - self._last_yield < self.heartbeat_s:
+            return False
+        self._last_yield = time.monotonic()
+        return True
+
+    def _sleep(self, seconds: float) -> Iterator[SampleChunk]:
+        """Wait ``seconds`` (or until stopped), yielding heartbeats; True when stopped."""
+        t_end = time.monotonic() + seconds
+        while True:
+            left = t_end - time.monotonic()
+            if left <= 0:
+                return self._stop.is_set()
+            step = left if self.heartbeat_s is None else min(left, self.heartbeat_s)
+            if self._stop.wait(step):
+                return True
+            if self._beat_due():
+                yield self.parser.empty()
+
+    def _wait_reconnect(self, err: BaseException) -> Iterator[SampleChunk]:
+        """Back-off loop (a generator of heartbeats); returns True when reconnected,
+        False when stopped."""
         t0_host = self.host_clock.now_ns()
         t0 = time.monotonic()
         delay = self.backoff[0]
@@ -413,8 +440,7 @@ class SerialReader:
         while not self._stop.is_set():
             if self.duration is not None and time.monotonic() - self._t_start >= self.duration:
                 return False
-            self._stop.wait(delay)
-            if self._stop.is_set():
+            if (yield from self._sleep(delay)):
                 return False
             attempt += 1
             self.stats.reconnect_attempts += 1
@@ -471,7 +497,7 @@ class SerialReader:
                             f"serial device {self.url} disconnected ({e}); reconnect is off, "
                             f"so the run ends after the {self._yielded} samples received"
                         ) from e
-                    if not self._wait_reconnect(e):
+                    if not (yield from self._wait_reconnect(e)):
                         break
                     continue
                 if data:
@@ -488,10 +514,13 @@ class SerialReader:
                     or self._count_done()
                 ):
                     yield self._take()
+                elif self._beat_due():
+                    yield self.parser.empty()
                 if (
                     self.timeout_s is not None
                     and now - max(self._last_sample_at, self._connected_at) > self.timeout_s
                 ):
+                    self._add(self.parser.finish(self.host_clock.now_ns()))
                     if self._pending:
                         yield self._take()
                     raise SerialTimeout(self._timeout_message(self.timeout_s))

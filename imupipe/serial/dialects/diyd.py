@@ -154,10 +154,17 @@ class DIYdParser(Parser):
         accepted: list[tuple[int, int]] = []
         end = 0  # end of the last accepted frame (buffer offset)
         consumed = None
-        for p, s, mid in zip(cands, status, ids, strict=True):
+        for k, (p, s, mid) in enumerate(zip(cands, status, ids, strict=True)):
             if p < end:
                 continue  # inside an accepted frame
             if s == _VALID:
+                clash = self._clash(data, cands, status, ids, sizes, k, final)
+                if clash == "wait":  # decide once the overlapping frame is complete
+                    consumed = p
+                    break
+                if clash == "collision":
+                    st.bad_checksum += 1
+                    continue
                 if p > end:
                     self._skip(p - end)
                 accepted.append((p, mid))
@@ -185,6 +192,36 @@ class DIYdParser(Parser):
         if consumed > end:
             self._skip(consumed - end)
         return accepted, consumed
+
+    @staticmethod
+    def _clash(data: bytes, cands, status, ids, sizes, k: int, final: bool) -> str | None:
+        """Does a frame start inside the valid frame ``k`` and run past its end?
+
+        Genuine frames follow one another; they do not overlap. A frame cut short (dropped
+        bytes, truncation) borrows the first bytes of the next frame, and its 16-bit
+        checksum then matches by chance once in 65536 times. When the frame starting
+        inside it is valid too, the cut-short one is that collision ("collision"; it is
+        counted as a bad checksum and scanning goes on at the byte after its 'D'). When
+        that frame, or its preamble at the end of the buffer, is not complete yet, the
+        decision waits for more bytes ("wait"; about 1 frame in 256 ends in a 'D', and
+        waits for the next read).
+        """
+        p = cands[k]
+        fe = p + sizes[ids[k]]
+        for j in range(k + 1, len(cands)):
+            q = cands[j]
+            if q >= fe:
+                break
+            if status[j] == _VALID and q + sizes[ids[j]] > fe:
+                return "collision"
+            if status[j] == _INCOMPLETE and not final:
+                return "wait"
+        if not final:
+            n = len(data)
+            for q in range(max(p + 1, n - len(PREAMBLE) + 1), fe):
+                if PREAMBLE.startswith(data[q:n]):
+                    return "wait"
+        return None
 
     def _skip(self, nbytes: int) -> None:
         if nbytes <= 0:
