@@ -25,7 +25,7 @@ import numpy as np
 
 from imupipe.formats.mcap_read import Channel, Schema, scan_mcap
 
-__all__ = ["IMU_TYPES", "format_info_text", "is_imu_type", "summarize_mcap"]
+__all__ = ["IMU_TYPES", "format_info_text", "is_imu_type", "summarize_mcap", "topic_stats"]
 
 #: Message types that carry IMU data (ROS 2 names; ROS 1 spellings are accepted too).
 IMU_TYPES = frozenset(
@@ -92,6 +92,23 @@ def _topic_stats(
         idx = np.flatnonzero(d > gap_factor * median)
         out["gap_count"] = int(idx.size)
         out["gaps"] = [{"after_ns": int(t[i]), "length_s": int(d[i]) / 1e9} for i in idx[:max_gaps]]
+    return out
+
+
+def topic_stats(
+    topic: str,
+    type_name: str | None,
+    times: Any,
+    *,
+    encoding: str = "",
+    gap_factor: float = GAP_FACTOR,
+    max_gaps: int = MAX_GAPS_LISTED,
+) -> dict[str, Any]:
+    """One ``topics`` entry of :func:`summarize_mcap` for any log times (ns), e.g. of a
+    ROS bag topic or a CSV field (used by ``imupipe info`` for those formats)."""
+    t = np.asarray(times, dtype=np.int64).reshape(-1)
+    out = _topic_stats(topic, type_name, encoding, [], t, gap_factor, max_gaps)
+    del out["channel_ids"]
     return out
 
 

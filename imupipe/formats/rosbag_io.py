@@ -681,6 +681,15 @@ class BagWriter:
             self._writer = None
         self._closed = True
 
+    def set_custom_data(self, key: str, value: str) -> None:
+        """ROS 2: a ``custom_data`` entry of ``metadata.yaml``; ROS 1 bags have none
+        (ignored)."""
+        if self.kind != "ros2":
+            return
+        self.open()
+        assert isinstance(self._writer, Writer2)
+        self._writer.set_custom_data(key, value)
+
     # ----------------------------------------------------------------- connections
 
     def add_topic(self, topic: str, msgtype: str | None = None):

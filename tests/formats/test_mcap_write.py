@@ -1,16 +1,13 @@
 """McapLogWriter output checked with the mcap package's readers and with rosbags.
 
-The throughput benchmark is opt-in:
-``IMUPIPE_BENCH=1 python -m pytest tests/formats/test_mcap_write.py -k bench -s``.
+The throughput benchmark is ``python bench/logs.py``.
 """
 
 from __future__ import annotations
 
 import io
-import os
 import shutil
 import struct
-import time
 import zlib
 from pathlib import Path
 
@@ -348,105 +345,3 @@ def test_validation_errors(tmp_path):
         w.add_channel("/imu/temperature")
         with pytest.raises(ValueError, match="already has type"):
             w.add_channel("/imu/temperature", "sensor_msgs/msg/Imu")
-
-
-# ---------------------------------------------------------------------- benchmark
-
-
-@pytest.mark.skipif(not os.environ.get("IMUPIPE_BENCH"), reason="set IMUPIPE_BENCH=1")
-def test_bench_imu_1m(tmp_path):
-    """Encode+write and read+decode 1M Imu messages: vectorised vs per-message."""
-    from mcap.writer import CompressionType, Writer
-
-    n = int(os.environ.get("IMUPIPE_BENCH_N", 1_000_000))
-    rng = np.random.default_rng(0)
-    t = 1_700_000_000 * 10**9 + np.arange(n, dtype=np.int64) * 10_000_000
-    accel = rng.normal(size=(n, 3))
-    gyro = rng.normal(size=(n, 3))
-    q = rng.normal(size=(n, 4))
-    dcm = rc.quat_enu_to_dcm_nwu(q / np.linalg.norm(q, axis=1, keepdims=True))
-    fields = {"accel": accel, "gyro": gyro, "dcm": dcm}
-    units = {"accel": "g", "gyro": "deg/s"}
-    batch = 65536
-    out = {}
-
-    # vectorised: ros_codec.encode + McapLogWriter.write_batch
-    fast = tmp_path / "fast.mcap"
-    t0 = time.perf_counter()
-    with McapLogWriter(fast) as w:
-        for i in range(0, n, batch):
-            s = slice(i, i + batch)
-            w.write_fields("/imu/data", t[s], {k: v[s] for k, v in fields.items()}, units)
-    out["write vectorised"] = time.perf_counter() - t0
-
-    # straightforward: rosbags objects + serialize_cdr per message + mcap Writer
-    store = get_typestore(Stores.ROS2_HUMBLE)
-    T = store.types
-    Imu, Hdr, Time = (
-        T["sensor_msgs/msg/Imu"],
-        T["std_msgs/msg/Header"],
-        T["builtin_interfaces/msg/Time"],
-    )
-    Quat, Vec = T["geometry_msgs/msg/Quaternion"], T["geometry_msgs/msg/Vector3"]
-    slow = tmp_path / "slow.mcap"
-    t0 = time.perf_counter()
-    with open(slow, "wb") as f:
-        w = Writer(f, compression=CompressionType.ZSTD)
-        w.start("ros2", "bench")
-        sid = w.register_schema(
-            "sensor_msgs/msg/Imu", "ros2msg", ros2_schema("sensor_msgs/msg/Imu")
-        )
-        cid = w.register_channel("/imu/data", "cdr", sid)
-        zeros = np.zeros(9)
-        for i in range(0, n, batch):
-            s = slice(i, i + batch)
-            qq = rc.dcm_nwu_to_quat_enu(dcm[s])  # same math, per-message serialisation
-            a = accel[s] * 9.80665
-            g = np.deg2rad(gyro[s])
-            for j, ti in enumerate(t[s].tolist()):
-                msg = Imu(
-                    Hdr(Time(ti // 10**9, ti % 10**9), "imu_link"),
-                    Quat(*qq[j]),
-                    zeros,
-                    Vec(*g[j]),
-                    zeros,
-                    Vec(*a[j]),
-                    zeros,
-                )
-                w.add_message(cid, ti, bytes(store.serialize_cdr(msg, "sensor_msgs/msg/Imu")), ti)
-        w.finish()
-    out["write per-message"] = time.perf_counter() - t0
-
-    # read, straightforward: mcap reader + rosbags deserialize_cdr per message
-    t0 = time.perf_counter()
-    acc = np.empty((n, 3))
-    with open(slow, "rb") as f:
-        for k, (_s, _c, m) in enumerate(make_reader(f).iter_messages()):
-            obj = store.deserialize_cdr(m.data, "sensor_msgs/msg/Imu")
-            la = obj.linear_acceleration
-            acc[k] = (la.x, la.y, la.z)
-    out["read per-message"] = time.perf_counter() - t0
-
-    # read, vectorised decode: imupipe's streaming reader, ros_codec.decode per batch
-    from imupipe.formats.mcap_read import iter_mcap
-
-    t0 = time.perf_counter()
-    parts = []
-    buf = []
-    for m in iter_mcap(fast):
-        buf.append(m.data)
-        if len(buf) == batch:
-            parts.append(rc.decode("/imu/data", buf).fields["accel"])
-            buf = []
-    if buf:
-        parts.append(rc.decode("/imu/data", buf).fields["accel"])
-    out["read vectorised"] = time.perf_counter() - t0
-    np.testing.assert_allclose(np.concatenate(parts), acc, rtol=0, atol=0)
-
-    for k, v in out.items():
-        print(f"{k:>18}: {n / v / 1e3:8.0f} k msg/s  ({v:.2f} s)")
-    print(f"{'write speed-up':>18}: {out['write per-message'] / out['write vectorised']:.1f}x")
-    print(f"{'read speed-up':>18}: {out['read per-message'] / out['read vectorised']:.1f}x")
-    print(
-        f"sizes: vectorised {fast.stat().st_size / 1e6:.1f} MB, per-message {slow.stat().st_size / 1e6:.1f} MB"
-    )

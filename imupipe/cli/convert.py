@@ -1,0 +1,262 @@
+"""``imupipe convert IN OUT``: between canonical CSV, MCAP, ROS 1 bags and ROS 2 bags.
+
+The command builds a graph in code, ``source -> [trim] -> sink``, and runs it through
+the same build and run path as ``imupipe run`` (so every check, the refusal to
+overwrite an input and the atomic output apply).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from imupipe.cli.common import err, guarded
+from imupipe.errors import ConfigError, DataError, GraphError
+from imupipe.pipeline.build import ParamError, build_graph
+from imupipe.pipeline.executor import DEFAULT_BATCH_SIZE, run_graph
+from imupipe.pipeline.graph import GraphSpec, NodeSpec
+from imupipe.pipeline.progress import Progress
+from imupipe.pipeline.yamlpos import NOWHERE
+
+FORMATS = ("csv", "mcap", "bag", "ros2")
+_SOURCE = {"csv": "csv", "mcap": "mcap", "bag": "rosbag", "ros2": "rosbag"}
+_SINK = {"csv": "csv", "mcap": "mcap", "bag": "rosbag", "ros2": "rosbag"}
+_SUFFIX = {".csv": "csv", ".mcap": "mcap", ".bag": "bag", ".db3": "ros2"}
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _check_format(value: str | None, option: str) -> str | None:
+    if value is None:
+        return None
+    v = value.strip().lower()
+    aliases = {"ros1": "bag", "rosbag": "bag", "rosbag2": "ros2"}
+    v = aliases.get(v, v)
+    if v not in FORMATS:
+        raise ConfigError(f"{option} {value!r}: use one of {', '.join(FORMATS)}")
+    return v
+
+
+def detect_format(path: Path) -> str:
+    """The format of an existing log: its signature (MCAP, ROS 1 bag, SQLite), else
+    its name, else a canonical CSV header."""
+    if path.is_dir():
+        if (path / "metadata.yaml").is_file() or any(
+            p.suffix in (".db3", ".mcap") for p in path.iterdir()
+        ):
+            return "ros2"
+        raise ConfigError(f"{path} is a folder but not a ROS 2 bag (no metadata.yaml)")
+    if not path.exists():
+        raise ConfigError(f"no such file or folder: {path}")
+    try:
+        with path.open("rb") as f:
+            head = f.read(64)
+    except OSError as exc:
+        raise DataError(f"cannot read {path}: {exc.strerror}") from None
+    # a binary signature is certain; then the name; then a canonical CSV header
+    if head.startswith(_MCAP_MAGIC):
+        return "mcap"
+    if head.startswith(b"#ROSBAG V2.0"):
+        return "bag"
+    if head.startswith(b"SQLite format 3\x00"):
+        return "ros2"
+    if path.suffix.lower() in _SUFFIX:
+        return _SUFFIX[path.suffix.lower()]
+    text = head.lstrip(b"\xef\xbb\xbf")
+    if text.startswith(b"t_ns"):
+        return "csv"
+    raise ConfigError(f"cannot tell the format of {path}; give --from ({', '.join(FORMATS)})")
+
+
+def output_format(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix in (".csv", ".mcap", ".bag"):
+        return suffix[1:]
+    raise ConfigError(
+        f"cannot tell the output format of {path} from its name; give --to "
+        f"({', '.join(FORMATS)}; a ROS 2 bag folder is --to ros2)"
+    )
+
+
+def _inside(child: Path, parent: Path) -> bool:
+    try:
+        child.resolve().relative_to(parent.resolve())
+        return True
+    except ValueError:
+        return False
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        if a.exists() and b.exists():
+            return a.samefile(b)
+    except OSError:
+        pass
+    return a.resolve() == b.resolve()
+
+
+def check_not_input(src: Path, dst: Path) -> None:
+    """Refuse an output that would overwrite (or delete, or sit inside) the input."""
+    clash = _same(src, dst) or (src.is_dir() and _inside(dst, src)) or _inside(src, dst)
+    if clash:
+        raise ConfigError(f"refusing to overwrite the input {src} (choose another output)")
+
+
+def _probe(fmt: str, path: Path) -> None:
+    """A log without IMU topics is a data problem (exit 1), said in one sentence."""
+    try:
+        if fmt == "mcap":
+            from imupipe.plugins.mcapfile import mcap_inventory
+
+            inv = mcap_inventory(path)
+        elif fmt in ("bag", "ros2"):
+            from imupipe.plugins.rosbag import bag_inventory
+
+            inv, _ = bag_inventory(path)
+        else:
+            return
+    except ParamError as exc:
+        raise DataError(str(exc)) from None
+    inv.require_imu()
+
+
+def _parse_fields(text: str | None) -> list[str] | None:
+    if text is None:
+        return None
+    fields = [f.strip() for f in text.split(",") if f.strip()]
+    if not fields:
+        raise ConfigError("--fields: give field names separated by commas, e.g. accel,gyro")
+    return fields
+
+
+def _number(text: str | None, option: str) -> int | float | None:
+    if text is None:
+        return None
+    t = text.strip()
+    try:
+        return int(t)
+    except ValueError:
+        pass
+    try:
+        return float(t)
+    except ValueError:
+        raise ConfigError(
+            f"{option} {text!r}: give seconds from the start (e.g. 12.5) or an absolute "
+            "t_ns (an integer >= 1e15)"
+        ) from None
+
+
+def build_convert_graph(
+    src: Path,
+    src_fmt: str,
+    dst: Path,
+    dst_fmt: str,
+    *,
+    start: int | float | None = None,
+    end: int | float | None = None,
+    fields: list[str] | None = None,
+    storage: str | None = None,
+) -> GraphSpec:
+    spec = GraphSpec(file="imupipe convert", base_dir=Path.cwd())
+    spec.nodes["input"] = NodeSpec(
+        "input", "source", NOWHERE, plugin=_SOURCE[src_fmt], params={"path": str(src)}
+    )
+    upstream = "input"
+    if start is not None or end is not None:
+        params = {k: v for k, v in (("start", start), ("end", end)) if v is not None}
+        spec.nodes["trim"] = NodeSpec(
+            "trim", "stage", NOWHERE, plugin="trim", inputs=[("input", NOWHERE)], params=params
+        )
+        upstream = "trim"
+    sink_params: dict = {"path": str(dst)}
+    if fields is not None:
+        sink_params["fields"] = fields
+    if dst_fmt in ("bag", "ros2"):
+        sink_params["format"] = dst_fmt
+        if storage is not None:
+            sink_params["storage"] = storage
+    elif storage is not None:
+        raise ConfigError("--storage applies to ROS 2 bag output (--to ros2) only")
+    spec.nodes["output"] = NodeSpec(
+        "output",
+        "sink",
+        NOWHERE,
+        plugin=_SINK[dst_fmt],
+        inputs=[(upstream, NOWHERE)],
+        params=sink_params,
+    )
+    return spec
+
+
+def convert(
+    src: Annotated[Path, typer.Argument(metavar="IN", help="the input log", show_default=False)],
+    dst: Annotated[
+        Path,
+        typer.Argument(metavar="OUT", help="the output (written atomically)", show_default=False),
+    ],
+    from_: Annotated[
+        str | None, typer.Option("--from", help="input format: csv, mcap, bag, ros2")
+    ] = None,
+    to: Annotated[
+        str | None, typer.Option("--to", help="output format: csv, mcap, bag, ros2")
+    ] = None,
+    start: Annotated[
+        str | None,
+        typer.Option(help="first time kept: seconds from the start, or absolute t_ns (>= 1e15)"),
+    ] = None,
+    end: Annotated[
+        str | None, typer.Option(help="keep samples before this time (same forms as --start)")
+    ] = None,
+    fields: Annotated[
+        str | None, typer.Option(help="fields to write, comma-separated (default: all)")
+    ] = None,
+    storage: Annotated[
+        str | None, typer.Option(help="ROS 2 bag storage: sqlite3 (default) or mcap")
+    ] = None,
+    batch_size: Annotated[int, typer.Option(min=1, help="samples per batch")] = DEFAULT_BATCH_SIZE,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no summary on stderr")] = False,
+) -> None:
+    """Convert a log between csv, mcap, bag (ROS 1) and ros2 (ROS 2 bag folder).
+
+    Formats come from the names (.csv, .mcap, .bag, a folder with metadata.yaml) or the
+    content; --from/--to override. --start/--end keep start <= t < end: seconds from the
+    first sample, or absolute t_ns (integers >= 1e15).
+
+    Example: imupipe convert flight.csv flight.mcap --start 10 --end 70 --fields accel,gyro
+    """
+
+    def go() -> None:
+        src_fmt = _check_format(from_, "--from") or detect_format(src)
+        dst_fmt = _check_format(to, "--to") or output_format(dst)
+        if storage is not None and storage not in ("sqlite3", "mcap"):
+            raise ConfigError(f"--storage {storage!r}: use sqlite3 or mcap")
+        if src_fmt != "ros2" and not src.exists():
+            raise ConfigError(f"no such file: {src}")
+        check_not_input(src, dst)
+        _probe(src_fmt, src)
+        spec = build_convert_graph(
+            src,
+            src_fmt,
+            dst,
+            dst_fmt,
+            start=_number(start, "--start"),
+            end=_number(end, "--end"),
+            fields=_parse_fields(fields),
+            storage=storage,
+        )
+        try:
+            built = build_graph(spec)
+        except GraphError as exc:
+            raise ConfigError("; ".join(d.message for d in exc.diagnostics)) from None
+        total = None if start or end else built.sources()["input"].total_hint()
+        report = run_graph(built, batch_size=batch_size, progress=Progress(total))
+        if not quiet:
+            rate = report.samples / report.seconds if report.seconds > 0 else 0.0
+            written = report.node_stats.get("output", {}).get("rows", report.samples)
+            err(
+                f"imupipe: {src} ({src_fmt}) -> {dst} ({dst_fmt}): {written:,} samples "
+                f"in {report.seconds:.2f} s ({rate:,.0f}/s)"
+            )
+
+    guarded(go)

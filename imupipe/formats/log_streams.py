@@ -1,0 +1,894 @@
+"""Topic <-> field mapping shared by the ``mcap`` and ``rosbag`` plugins (interfaces.md §5).
+
+The two plugins are thin: they turn their file into an *inventory* (which topics, of
+which type, how many messages, what imupipe recorded about them) and a stream of raw
+messages; everything else lives here:
+
+* :func:`plan_read` picks the topics to read (``imu_topic``, ``mag_topic``, ...) and
+  decides the schema at build time: which field comes from which topic, in which unit.
+* :class:`StreamMerger` decodes the messages in vectorised batches, puts every topic in
+  header-stamp order (bounded reordering window) and joins the topics onto the rows of
+  the primary topic (``join: latest`` sample-and-hold, or ``join: exact`` stamps).
+* :func:`plan_write` / :func:`encode_fields` are the sink side: which topics a schema is
+  written to (``ros_codec.plan_topics``), the metadata that lets imupipe read its own
+  files back exactly (field order, units, fields per topic), and the column arrays.
+
+Time: a row's ``t_ns`` is the primary message's ``header.stamp``; the log time (receive
+time) is kept as ``t_host_ns`` when the stream had it when it was written (or with
+``log_time: true``). See docs/formats.md for the user-facing description.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field as ParamField
+
+from imupipe.errors import DataError, SchemaMismatch
+from imupipe.formats import msgs
+from imupipe.formats import ros_codec as rc
+from imupipe.pipeline.batch import Batch
+from imupipe.pipeline.build import ParamError
+from imupipe.pipeline.params import FilePath, Params
+from imupipe.pipeline.schema import CANONICAL_FIELDS, FLOAT, INT, Field, Schema, canonical_field
+
+__all__ = [
+    "DEFAULT_UNITS",
+    "LogInventory",
+    "LogSinkParams",
+    "LogSourceParams",
+    "LogTopic",
+    "NoImuData",
+    "ReadPlan",
+    "StreamMerger",
+    "WritePlan",
+    "encode_fields",
+    "norm_type",
+    "plan_read",
+    "plan_write",
+]
+
+log = logging.getLogger("imupipe.formats.log_streams")
+
+IMU, MAG, TEMP, RAW, ATT = rc.IMU, rc.MAG, rc.TEMP, rc.RAW, rc.ATT
+
+#: Units a log source emits when neither ``units:`` nor the file say otherwise: the
+#: units imupipe's stages and the thesis chain work in.
+DEFAULT_UNITS: dict[str, str] = {
+    "accel": "g",
+    "gyro": "deg/s",
+    "mag": "uT",
+    "temp": "degC",
+    "dcm": "1",
+    "angles": "deg",
+    "angles2": "deg",
+}
+
+#: Field order of streams whose file does not record one (ROS 1 bags, foreign logs).
+CANONICAL_ORDER = (
+    "accel",
+    "gyro",
+    "mag",
+    "mag_ref",
+    "temp",
+    "dcm",
+    "angles",
+    "angles2",
+    "t_device_ms",
+    "t_host_ns",
+)
+
+#: The roles a log source reads, each from one topic, and the type that topic must have.
+ROLES = ("imu", "mag", "temp", "raw", "attitude")
+ROLE_TYPES = {"imu": IMU, "mag": MAG, "temp": TEMP, "raw": RAW, "attitude": ATT}
+_STANDARD = {
+    "imu": ("/imu/data_raw", "/imu/data"),
+    "mag": ("/imu/mag",),
+    "temp": ("/imu/temperature",),
+    "raw": ("/imupipe/raw",),
+    "attitude": ("/imupipe/attitude",),
+}
+#: Topic names next to an explicitly chosen IMU topic (``/imu1/data_raw`` -> ``/imu1/mag``).
+_SIBLINGS = {"mag": ("mag",), "temp": ("temperature", "temp")}
+#: Which role provides a field when several could: the first one listed.
+_PROVIDERS = {
+    "accel": ("imu", "raw"),
+    "gyro": ("imu", "raw"),
+    "mag": ("mag", "raw"),
+    "temp": ("temp", "raw"),
+    "dcm": ("attitude", "imu"),
+    "angles": ("attitude",),
+    "angles2": ("attitude",),
+    "mag_ref": ("raw",),
+    "t_device_ms": ("raw",),
+}
+#: Primary topic (one row per message) preference.
+_PRIMARY_ORDER = ("imu", "raw", "attitude", "mag", "temp")
+
+#: Channel metadata (MCAP) / custom_data (ROS 2 bag) keys imupipe writes.
+META_SCHEMA = "imupipe.schema"  # JSON [[field, unit], ...]: the stream's fields in order
+META_FIELDS = "imupipe.fields"  # MCAP channel: comma-separated fields on this topic
+META_TOPICS = "imupipe.topics"  # ROS 2 custom_data: JSON {topic: [fields]}
+
+PEEK_MESSAGES = 32  # per topic, decoded at build time (files without imupipe metadata)
+SCAN_LIMIT = 50_000  # messages a build-time scan reads at most (files without summary)
+MAX_QUEUE = 1 << 18  # messages buffered per topic before the merge is forced on
+_NEG = -(2**63)
+_POS = 2**63 - 1
+
+
+class NoImuData(DataError):
+    """The log holds no topic imupipe can read as IMU data."""
+
+
+def norm_type(name: str | None) -> str | None:
+    """``sensor_msgs/Imu``, ``sensor_msgs::msg::Imu`` -> ``sensor_msgs/msg/Imu``."""
+    if not name:
+        return None
+    parts = [p for p in name.strip().replace("::", "/").split("/") if p]
+    if len(parts) == 2:
+        parts.insert(1, "msg")
+    return "/".join(parts)
+
+
+# ------------------------------------------------------------------------ inventory
+
+
+@dataclass
+class LogTopic:
+    """One topic of a log, as far as imupipe is concerned."""
+
+    topic: str
+    msgtype: str | None  # normalised (pkg/msg/Name), None without schema
+    count: int | None = None  # None: unknown (no statistics, not fully scanned)
+    ros_version: int | None = None  # 1 or 2 when imupipe can decode it
+    reason: str = ""  # why it cannot be decoded
+    sample: list[bytes] = field(default_factory=list)  # first payloads (build-time peek)
+    recorded: tuple[str, ...] | None = None  # fields imupipe wrote here (from metadata)
+
+    @property
+    def decodable(self) -> bool:
+        return self.ros_version is not None
+
+    @property
+    def is_imu(self) -> bool:
+        return self.decodable and self.msgtype in rc.SUPPORTED_MSGTYPES and self.count != 0
+
+
+@dataclass
+class LogInventory:
+    """What a log holds: its topics, and the stream schema imupipe recorded (if any)."""
+
+    path: str
+    format: str  # "mcap", "bag", "ros2"
+    topics: dict[str, LogTopic]
+    #: [(field, unit)] of the stream that was written (imupipe files only)
+    recorded_schema: list[tuple[str, str]] | None = None
+    complete: bool = True  # the build-time look saw every channel (summary or full scan)
+    warnings: list[str] = field(default_factory=list)
+
+    def imu_topics(self) -> list[LogTopic]:
+        return [t for t in self.topics.values() if t.is_imu]
+
+    def describe(self) -> str:
+        if not self.topics:
+            return "it has no topics"
+        items = []
+        for t in sorted(self.topics.values(), key=lambda t: t.topic):
+            items.append(f"{t.topic or '(no topic)'} ({t.msgtype or 'no schema'})")
+        more = "" if self.complete else ", and maybe more later in the file"
+        return "its topics: " + ", ".join(items) + more
+
+    def require_imu(self) -> None:
+        if not self.imu_topics():
+            raise NoImuData(f"{self.path} holds no IMU data ({self.describe()})")
+
+
+def parse_schema_meta(text: str | None) -> list[tuple[str, str]] | None:
+    if not text:
+        return None
+    try:
+        items = json.loads(text)
+        out = [(str(n), str(u)) for n, u in items]
+    except (ValueError, TypeError):
+        return None
+    return out or None
+
+
+_MSG_FIELD = re.compile(r"^\s*([A-Za-z0-9_/\[\]<=]+)\s+([A-Za-z_][A-Za-z0-9_]*)\s*$")
+
+
+def same_definition(schema_text: str, msgtype: str) -> bool:
+    """Whether a file's schema text for an ``imupipe_msgs`` type has our field names."""
+    first = re.split(r"^={10,}\s*$", schema_text, maxsplit=1, flags=re.M)[0]
+
+    def names(text: str) -> list[str]:
+        out = []
+        for line in text.splitlines():
+            line = line.split("#", 1)[0]
+            m = _MSG_FIELD.match(line)
+            if m:
+                out.append(m.group(2))
+        return out
+
+    return names(first) == names(msgs.msg_text(msgtype))
+
+
+# ------------------------------------------------------------------------- params
+
+
+class LogSourceParams(Params):
+    path: FilePath = ParamField(description="the log (relative to the graph's folder)")
+    imu_topic: str | None = ParamField(
+        None,
+        description="sensor_msgs/Imu topic: accel, gyro (and orientation -> dcm); default "
+        "/imu/data_raw, else /imu/data, else the only Imu topic; '' reads none",
+    )
+    mag_topic: str | None = ParamField(
+        None,
+        description="sensor_msgs/MagneticField topic -> mag; default /imu/mag (or the "
+        "'mag' topic next to an explicit imu_topic); '' reads none",
+    )
+    temp_topic: str | None = ParamField(
+        None,
+        description="sensor_msgs/Temperature topic -> temp; default /imu/temperature (or "
+        "'temperature' next to imu_topic); '' reads none",
+    )
+    raw_topic: str | None = ParamField(
+        None,
+        description="imupipe_msgs/RawImu topic -> raw fields in lsb; default /imupipe/raw",
+    )
+    attitude_topic: str | None = ParamField(
+        None,
+        description="imupipe_msgs/Attitude topic -> dcm, angles, angles2; default "
+        "/imupipe/attitude",
+    )
+    join: Literal["latest", "exact"] = ParamField(
+        "latest",
+        description="how other topics join the primary topic's rows: 'latest' holds each "
+        "topic's most recent message (stamp <= the row's), 'exact' needs the same stamp",
+    )
+    max_age: float | None = ParamField(
+        None,
+        gt=0,
+        description="join: latest: a held value older than this many seconds is missing",
+    )
+    reorder_window: float = ParamField(
+        1.0,
+        ge=0,
+        description="seconds of header-stamp disorder put right within a topic; later "
+        "messages are dropped (with a warning)",
+    )
+    units: dict[str, str] = ParamField(
+        default_factory=dict,
+        description="output unit per field, e.g. {accel: m/s^2}; default: the units "
+        "recorded by imupipe, else g, deg/s, uT, degC",
+    )
+    log_time: bool | None = ParamField(
+        None,
+        description="emit the log (receive) time as field t_host_ns; default: when the "
+        "stream had t_host_ns when it was written",
+    )
+
+
+class LogSinkParams(Params):
+    path: FilePath = ParamField(description="output file (written atomically)")
+    fields: list[str] | None = ParamField(
+        None, description="fields to write, in this order (default: every field that fits)"
+    )
+    frame_id: str = ParamField(rc.DEFAULT_FRAME_ID, description="header.frame_id")
+
+
+# ------------------------------------------------------------------------ reading
+
+
+@dataclass(frozen=True)
+class FieldRead:
+    out: Field  # the emitted field (name, shape, unit, dtype)
+    src_unit: str  # unit of the decoded value
+
+
+@dataclass
+class TopicRead:
+    role: str
+    topic: str
+    msgtype: str
+    ros_version: int
+    fields: dict[str, FieldRead]  # out field name -> how
+
+
+@dataclass
+class ReadPlan:
+    topics: list[TopicRead]  # the primary first
+    schema: Schema
+    log_time: bool  # emit t_host_ns from the primary's log time
+
+    @property
+    def primary(self) -> TopicRead:
+        return self.topics[0]
+
+    def topic_names(self) -> list[str]:
+        return [t.topic for t in self.topics]
+
+
+def _namespace(topic: str) -> str:
+    return topic.rpartition("/")[0]
+
+
+def _choose_topics(inv: LogInventory, p: LogSourceParams) -> dict[str, LogTopic]:
+    chosen: dict[str, LogTopic] = {}
+    explicit_imu = p.imu_topic not in (None, "")
+    for role in ROLES:
+        value = getattr(p, f"{role}_topic")
+        want = ROLE_TYPES[role]
+        param = f"{role}_topic"
+        if value == "":
+            continue
+        if value is not None:
+            t = inv.topics.get(value)
+            if t is None:
+                from imupipe.registry import did_you_mean
+
+                hint = did_you_mean(value, list(inv.topics))
+                raise ParamError(
+                    param,
+                    f"{inv.path} has no topic {value!r}"
+                    + (f" (did you mean {hint!r}?)" if hint else f" ({inv.describe()})"),
+                )
+            if t.msgtype != want:
+                raise ParamError(
+                    param, f"topic {value!r} in {inv.path} is a {t.msgtype}, not a {want}"
+                )
+            if not t.decodable:
+                raise ParamError(param, f"topic {value!r} in {inv.path}: {t.reason}")
+            chosen[role] = t
+            continue
+        candidates: list[str] = []
+        if role in _SIBLINGS and explicit_imu:
+            ns = _namespace(str(p.imu_topic))
+            candidates = [f"{ns}/{s}" for s in _SIBLINGS[role]]
+        else:
+            candidates = list(_STANDARD[role])
+        found = next(
+            (
+                inv.topics[c]
+                for c in candidates
+                if c in inv.topics and inv.topics[c].msgtype == want and inv.topics[c].is_imu
+            ),
+            None,
+        )
+        if found is None and not (role in _SIBLINGS and explicit_imu):
+            of_type = [t for t in inv.topics.values() if t.msgtype == want and t.is_imu]
+            if len(of_type) == 1:
+                found = of_type[0]
+            elif len(of_type) > 1 and role == "imu":
+                names = ", ".join(sorted(t.topic for t in of_type))
+                raise ParamError(
+                    "imu_topic",
+                    f"{inv.path} has several IMU topics ({names}); choose one with imu_topic",
+                )
+        if found is not None:
+            chosen[role] = found
+    return chosen
+
+
+def _peek(t: LogTopic) -> rc.Decoded | None:
+    if not t.sample or t.msgtype is None or t.ros_version is None:
+        return None
+    try:
+        return rc.decode(t.topic, t.sample, ros_version=t.ros_version, msgtype=t.msgtype)
+    except Exception:  # a broken first message: decide without the peek
+        return None
+
+
+def _offered(t: LogTopic) -> list[str]:
+    """The fields a topic carries: what imupipe recorded, else the type's fields less
+    what the first messages show to be absent (no orientation, unused raw fields)."""
+    assert t.msgtype is not None
+    spec = rc.spec_for(t.topic, t.msgtype)
+    names = list(spec.fields)
+    if t.recorded is not None:
+        return [n for n in t.recorded if n in spec.fields]
+    dec = _peek(t)
+    if dec is None or not len(dec):
+        return names
+    return [n for n in names if not _absent(t, n, dec)]
+
+
+def _absent(t: LogTopic, name: str, dec: rc.Decoded) -> bool:
+    """Whether the first messages show ``name`` to be unused on topic ``t``."""
+    v = dec.fields[name]
+    if t.msgtype == RAW:
+        return not np.any(v)  # absent raw fields are written as 0
+    if t.msgtype == IMU:
+        return bool(np.isnan(v).all())  # covariance[0] = -1: not provided
+    if t.msgtype == ATT and name in ("angles", "angles2"):
+        return bool(np.isnan(v).all() and not np.isnan(dec.fields["dcm"]).all())
+    return False
+
+
+def plan_read(inv: LogInventory, p: LogSourceParams) -> ReadPlan:
+    """Decide the topics to read and the stream schema (build time)."""
+    inv.require_imu()
+    for name, unit in p.units.items():
+        if name not in DEFAULT_UNITS:
+            raise ParamError(
+                "units", f"units: {name!r} is not a field with physical units in a log"
+            )
+        if unit != DEFAULT_UNITS[name] and not rc.convertible(name, unit):
+            allowed = ", ".join(u for u in CANONICAL_FIELDS[name][1] if rc.convertible(name, u))
+            raise ParamError("units", f"units: {name} cannot be in {unit!r} (use {allowed})")
+    chosen = _choose_topics(inv, p)
+    if not chosen:
+        raise NoImuData(
+            f"{inv.path}: none of its IMU topics ({', '.join(t.topic for t in inv.imu_topics())}) "
+            "is selected by the *_topic parameters"
+        )
+    offered = {role: _offered(t) for role, t in chosen.items()}
+    recorded_units = dict(inv.recorded_schema or [])
+
+    # who provides each field
+    provider: dict[str, str] = {}
+    for fname, roles in _PROVIDERS.items():
+        for role in roles:
+            if role in chosen and fname in offered[role]:
+                provider[fname] = role
+                break
+    reads: dict[str, dict[str, FieldRead]] = {role: {} for role in chosen}
+    for fname, role in provider.items():
+        t = chosen[role]
+        assert t.msgtype is not None
+        src_unit = rc.spec_for(t.topic, t.msgtype).fields[fname]
+        if src_unit == "lsb":
+            out = canonical_field(fname, "lsb")
+        elif fname == "t_device_ms":
+            out = Field("t_device_ms", (), recorded_units.get("t_device_ms", "ms"), INT)
+        else:
+            unit = p.units.get(fname)
+            if unit is None:
+                rec = recorded_units.get(fname)
+                unit = rec if rec is not None and rc.convertible(fname, rec) else None
+            if unit is None:
+                unit = DEFAULT_UNITS[fname]
+            out = canonical_field(fname, unit).with_unit(unit, FLOAT)
+        reads[role][fname] = FieldRead(out, src_unit)
+    for fname in p.units:
+        if fname in provider and reads[provider[fname]][fname].src_unit == "lsb":
+            raise ParamError(
+                "units", f"units: {fname} is read in lsb from {chosen[provider[fname]].topic}"
+            )
+
+    used = [role for role in chosen if reads[role]]
+    if not used:
+        raise NoImuData(f"{inv.path}: the selected topics carry no IMU fields")
+    primary = next(role for role in _PRIMARY_ORDER if role in used)
+    order = [primary, *(r for r in _PRIMARY_ORDER if r in used and r != primary)]
+    topics = [
+        TopicRead(
+            role,
+            chosen[role].topic,
+            str(chosen[role].msgtype),
+            int(chosen[role].ros_version or 2),
+            reads[role],
+        )
+        for role in order
+    ]
+
+    log_time = p.log_time
+    if log_time is None:
+        log_time = "t_host_ns" in recorded_units
+    fields = {fr.out.name: fr.out for t in topics for fr in t.fields.values()}
+    if log_time:
+        fields["t_host_ns"] = Field("t_host_ns", (), recorded_units.get("t_host_ns", "ns"), INT)
+    rank = {n: i for i, (n, _) in enumerate(inv.recorded_schema or [])}
+    canon = {n: len(rank) + i for i, n in enumerate(CANONICAL_ORDER)}
+    names = sorted(fields, key=lambda n: (rank.get(n, canon.get(n, 10**6)), n))
+    schema = Schema(
+        tuple(fields[n] for n in names),
+        {"source": inv.path, "topics": [t.topic for t in topics]},
+    )
+    return ReadPlan(topics, schema, bool(log_time))
+
+
+@dataclass
+class _Part:
+    """Messages of one topic, sorted by stamp: stamps, log times, columns, presence."""
+
+    t: np.ndarray
+    log: np.ndarray
+    cols: dict[str, np.ndarray]
+    ok: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    def take(self, sel: Any) -> _Part:
+        return _Part(
+            self.t[sel],
+            self.log[sel],
+            {k: v[sel] for k, v in self.cols.items()},
+            {k: v[sel] for k, v in self.ok.items()},
+        )
+
+    @staticmethod
+    def cat(parts: Sequence[_Part]) -> _Part:
+        parts = [p for p in parts if len(p)]
+        if len(parts) == 1:
+            return parts[0]
+        first = parts[0]
+        return _Part(
+            np.concatenate([p.t for p in parts]),
+            np.concatenate([p.log for p in parts]),
+            {k: np.concatenate([p.cols[k] for p in parts]) for k in first.cols},
+            {k: np.concatenate([p.ok[k] for p in parts]) for k in first.ok},
+        )
+
+
+def _sorted(t: np.ndarray) -> bool:
+    return t.shape[0] < 2 or bool((t[1:] >= t[:-1]).all())
+
+
+class StreamMerger:
+    """Decode raw messages of the planned topics and join them into batches of rows.
+
+    Feed ``(topic, log_time_ns, payload)`` in file order with :meth:`add`; iterate
+    :meth:`ready` after each feed and :meth:`finish` at the end. Memory is bounded:
+    each topic is decoded every ``batch_size`` messages, and rows are released once
+    every topic has reached ``reorder_window`` past them (or a topic queue exceeds
+    :data:`MAX_QUEUE` messages, when the merge goes on with what has arrived).
+    """
+
+    def __init__(
+        self,
+        plan: ReadPlan,
+        *,
+        batch_size: int,
+        join: str = "latest",
+        max_age_s: float | None = None,
+        reorder_window_s: float = 1.0,
+        logger: logging.Logger | None = None,
+        max_queue: int = MAX_QUEUE,
+    ):
+        self.plan = plan
+        self.batch_size = batch_size
+        self.join = join
+        self.max_age = None if max_age_s is None else round(max_age_s * 1e9)
+        self.window = round(reorder_window_s * 1e9)
+        self.log = logger or log
+        self.max_queue = max(int(max_queue), 2)
+        self.by_topic = {t.topic: t for t in plan.topics}
+        self._raw: dict[str, tuple[list[int], list[bytes]]] = {
+            t.topic: ([], []) for t in plan.topics
+        }
+        self._n_raw = 0
+        self._queue: dict[str, _Part | None] = {t.topic: None for t in plan.topics}
+        self._hold: dict[str, _Part | None] = {t.topic: None for t in plan.topics}
+        self._max_seen: dict[str, int | None] = {t.topic: None for t in plan.topics}
+        self._released = _NEG
+        self._forced = False
+        self.late = 0
+        self.cut = 0
+        self.rows = 0
+        self.messages = {t.topic: 0 for t in plan.topics}
+
+    # -- input
+
+    def add(self, topic: str, log_time: int, payload: bytes) -> bool:
+        """Queue one message; True when a decode round is due (call :meth:`ready`)."""
+        times, datas = self._raw[topic]
+        times.append(log_time)
+        datas.append(payload)
+        self._n_raw += 1
+        return self._n_raw >= self.batch_size
+
+    def appenders(self, topic: str) -> tuple[Any, Any]:
+        """``(times.append, payloads.append)`` for ``topic``: the fast way to feed
+        messages (call :meth:`ready` every ``batch_size`` messages)."""
+        times, datas = self._raw[topic]
+        return times.append, datas.append
+
+    def _decode_pending(self) -> None:
+        for topic, (times, datas) in self._raw.items():
+            if not datas:
+                continue
+            part = self._decode(self.by_topic[topic], times, datas)
+            times.clear()
+            datas.clear()
+            self.messages[topic] += len(part)
+            if self._released != _NEG:
+                fresh = part.t > self._released
+                if not fresh.all():
+                    self.late += int((~fresh).sum())
+                    part = part.take(fresh)
+            if not len(part):
+                continue
+            hi = int(part.t.max())
+            seen = self._max_seen[topic]
+            self._max_seen[topic] = hi if seen is None else max(seen, hi)
+            q = self._queue[topic]
+            if q is not None and len(q):
+                part = _Part.cat([q, part])
+            if not _sorted(part.t):
+                part = part.take(np.argsort(part.t, kind="stable"))
+            self._queue[topic] = part
+        self._n_raw = 0
+
+    def _decode(self, tr: TopicRead, times: list[int], datas: list[bytes]) -> _Part:
+        dec = rc.decode_msgtype(
+            tr.msgtype, datas, ros_version=tr.ros_version, fields=tuple(tr.fields)
+        )
+        n = len(dec)
+        cols: dict[str, np.ndarray] = {}
+        ok: dict[str, np.ndarray] = {}
+        for name, fr in tr.fields.items():
+            v = dec.fields[name]
+            f = fr.out
+            if f.dtype == INT:
+                v = v.astype(np.int64)
+                ok[name] = np.ones(n, bool)
+            else:
+                if fr.src_unit != f.unit:
+                    v = rc.convert_units(v, name, fr.src_unit, f.unit)
+                else:
+                    v = np.asarray(v, np.float64)
+                flat = v.reshape(n, -1)
+                ok[name] = ~np.isnan(flat).all(axis=1)
+            cols[name] = v.reshape(n, *f.shape)
+        return _Part(
+            np.asarray(dec.t_ns, np.int64), np.asarray(times, np.int64).reshape(n), cols, ok
+        )
+
+    # -- output
+
+    def _bound(self) -> int:
+        b = _POS
+        for topic in self._queue:
+            seen = self._max_seen[topic]
+            if seen is None:
+                b = _NEG
+                break
+            b = min(b, seen - self.window)
+        for topic, q in self._queue.items():
+            if q is not None and len(q) > self.max_queue:
+                forced = int(q.t[len(q) - self.max_queue // 2])
+                if forced > b:
+                    b = forced
+                    if not self._forced:
+                        self._forced = True
+                        lagging = [
+                            t for t, s in self._max_seen.items() if s is None or s - self.window < b
+                        ]
+                        self.log.warning(
+                            "%s lag%s far behind %s in the file; merging with what has arrived",
+                            ", ".join(lagging) or "some topics",
+                            "s" if len(lagging) == 1 else "",
+                            topic,
+                        )
+        return max(_NEG, min(b, _POS))
+
+    def ready(self) -> Iterator[Batch]:
+        """Rows that are final now (call after :meth:`add` returned True)."""
+        self._decode_pending()
+        b = self._bound()
+        if b > self._released:
+            yield from self._emit(b)
+
+    def finish(self, truncated: bool = False) -> Iterator[Batch]:
+        """Everything that is left; for a truncated file, only rows whose other topics
+        were not cut off (a clean prefix)."""
+        self._decode_pending()
+        b = _POS
+        if truncated:
+            seen = [s for t, s in self._max_seen.items() if t != self.plan.primary.topic]
+            seen = [s for s in seen if s is not None]
+            if seen:
+                b = min(seen)
+        yield from self._emit(b)
+        q = self._queue[self.plan.primary.topic]
+        if q is not None and len(q):
+            self.cut = len(q)
+            self._queue[self.plan.primary.topic] = None
+
+    def _emit(self, b: int) -> Iterator[Batch]:
+        primary = self.plan.primary
+        q = self._queue[primary.topic]
+        rows = None
+        if q is not None and len(q):
+            k = int(np.searchsorted(q.t, b, "right"))
+            rows, self._queue[primary.topic] = q.take(slice(0, k)), q.take(slice(k, None))
+        columns: dict[str, np.ndarray] = {}
+        present: dict[str, np.ndarray] = {}
+        if rows is not None and len(rows):
+            columns.update(rows.cols)
+            present.update(rows.ok)
+        for tr in self.plan.topics[1:]:
+            sq = self._queue[tr.topic]
+            head = None
+            if sq is not None and len(sq):
+                j = int(np.searchsorted(sq.t, b, "right"))
+                head, self._queue[tr.topic] = sq.take(slice(0, j)), sq.take(slice(j, None))
+            parts = [p for p in (self._hold[tr.topic], head) if p is not None and len(p)]
+            s = _Part.cat(parts) if parts else None
+            if rows is not None and len(rows):
+                self._join(rows, s, tr, columns, present)
+            if s is not None and len(s):
+                self._hold[tr.topic] = s.take(slice(len(s) - 1, None))
+        self._released = max(self._released, b)
+        if rows is None or not len(rows):
+            return
+        if self.plan.log_time:
+            columns["t_host_ns"] = rows.log
+        names = self.plan.schema.names
+        n = len(rows)
+        for name in names:
+            f = self.plan.schema[name]
+            m = present.get(name)
+            if m is not None and not m.all():
+                col = columns[name].copy()
+                col[~m] = np.nan if f.dtype == FLOAT else 0
+                columns[name] = col
+        batch = Batch(
+            rows.t,
+            {name: columns[name] for name in names},
+            {k: v for k, v in present.items() if k in columns and not v.all()},
+        )
+        self.rows += n
+        for start in range(0, n, self.batch_size):
+            yield batch.slice(start, start + self.batch_size) if n > self.batch_size else batch
+
+    def _join(
+        self,
+        rows: _Part,
+        s: _Part | None,
+        tr: TopicRead,
+        columns: dict[str, np.ndarray],
+        present: dict[str, np.ndarray],
+    ) -> None:
+        n = len(rows)
+        if s is None or not len(s):
+            for name, fr in tr.fields.items():
+                f = fr.out
+                fill = np.nan if f.dtype == FLOAT else 0
+                columns[name] = np.full((n, *f.shape), fill, f.dtype)
+                present[name] = np.zeros(n, bool)
+            return
+        idx = np.searchsorted(s.t, rows.t, "right") - 1
+        hit = idx >= 0
+        safe = np.where(hit, idx, 0)
+        if self.join == "exact":
+            hit &= s.t[safe] == rows.t
+        elif self.max_age is not None:
+            hit &= rows.t - s.t[safe] <= self.max_age
+        for name in tr.fields:
+            columns[name] = s.cols[name][safe]
+            present[name] = hit & s.ok[name][safe]
+
+    def stats(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"rows": self.rows}
+        out["messages"] = dict(self.messages)
+        if self.late:
+            out["late_dropped"] = self.late
+        if self.cut:
+            out["cut_rows_dropped"] = self.cut
+        return out
+
+    def report(self) -> None:
+        """Log what was dropped (call once at the end)."""
+        if self.late:
+            self.log.warning(
+                "%d message%s arrived more than reorder_window (%g s) out of stamp order "
+                "and were dropped",
+                self.late,
+                "" if self.late == 1 else "s",
+                self.window / 1e9,
+            )
+        if self.cut:
+            self.log.warning(
+                "dropped the last %d sample%s of %s: the file ends before their other "
+                "topics' messages",
+                self.cut,
+                "" if self.cut == 1 else "s",
+                self.plan.primary.topic,
+            )
+
+
+def merge_messages(
+    messages: Iterable[tuple[str, int, bytes]],
+    merger: StreamMerger,
+    truncated: Any = None,
+) -> Iterator[Batch]:
+    """Run ``messages`` through ``merger``; ``truncated()`` is asked at the end."""
+    add = merger.add
+    for topic, log_time, payload in messages:
+        if add(topic, log_time, payload):
+            yield from merger.ready()
+    yield from merger.finish(bool(truncated()) if callable(truncated) else bool(truncated))
+    merger.report()
+
+
+# ------------------------------------------------------------------------ writing
+
+
+@dataclass
+class WritePlan:
+    schema: Schema  # the fields written (after ``fields:``)
+    topics: dict[str, tuple[str, ...]]  # topic -> fields
+    units: dict[str, str]
+    log_field: str | None  # "t_host_ns" when present
+
+    def schema_json(self) -> str:
+        return json.dumps([[f.name, f.unit] for f in self.schema.fields])
+
+    def channel_metadata(self, topic: str) -> dict[str, str]:
+        return {META_SCHEMA: self.schema_json(), META_FIELDS: ",".join(self.topics[topic])}
+
+    def topics_json(self) -> str:
+        return json.dumps({t: list(f) for t, f in self.topics.items()})
+
+
+def plan_write(schema: Schema, fields: list[str] | None, logger: logging.Logger) -> WritePlan:
+    """Which topics a stream is written to (interfaces.md §5); raises SchemaMismatch for
+    ``fields:`` that are missing or cannot be written, warns about skipped fields."""
+    if fields is not None:
+        missing = [f for f in fields if f not in schema]
+        if missing:
+            raise SchemaMismatch(
+                f"fields {missing} are not in its input (it has: {', '.join(schema.names)})",
+                param="fields",
+            )
+        schema = schema.select(fields)
+    units = {f.name: f.unit for f in schema.fields}
+    for f in schema.fields:
+        if f.name in CANONICAL_FIELDS and f.shape != CANONICAL_FIELDS[f.name][0]:
+            raise SchemaMismatch(f"field '{f.name}' has shape {f.shape}", field=f.name)
+    topics, skipped = rc.plan_topics(units)
+    log_field = "t_host_ns" if "t_host_ns" in units else None
+    skipped = tuple(s for s in skipped if s != log_field)
+    if skipped:
+        why = []
+        for name in skipped:
+            u = units[name]
+            if name == "t_device_ms":
+                why.append(f"{name} (goes to /imupipe/raw, which only raw lsb fields fill)")
+            elif name in rc.ROS_UNITS:
+                why.append(f"{name} [{u}] (not convertible to {rc.ROS_UNITS[name]})")
+            else:
+                why.append(f"{name} [{u}] (no topic carries it)")
+        text = "; ".join(why)
+        if fields is not None:
+            raise SchemaMismatch(f"cannot write {text}", field=skipped[0], param="fields")
+        logger.warning("these fields are not written: %s", text)
+    if not topics:
+        have = ", ".join(schema.names) or "no fields"
+        raise SchemaMismatch(f"none of the fields of its input can be written (it has: {have})")
+    schema = schema.select([n for n in schema.names if n not in skipped])
+    return WritePlan(schema, topics, units, log_field)
+
+
+def encode_fields(batch: Batch, plan: WritePlan) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The field arrays to encode (missing values -> NaN, or 0 in raw fields) and the
+    log times (``t_host_ns`` where present, else ``t_ns``)."""
+    out: dict[str, np.ndarray] = {}
+    for f in plan.schema.fields:
+        if f.name == plan.log_field:
+            continue
+        col = batch.columns[f.name]
+        m = batch.present.get(f.name)
+        if m is not None and not m.all():
+            col = col.astype(np.float64 if f.unit != "lsb" else col.dtype, copy=True)
+            col[~m] = np.nan if f.unit != "lsb" else 0
+        out[f.name] = col
+    t = batch.t_ns
+    if plan.log_field is None:
+        return out, t
+    host = np.asarray(batch.columns[plan.log_field]).astype(np.int64)
+    m = batch.present.get(plan.log_field)
+    if m is not None:
+        host = np.where(m, host, t)
+    return out, host

@@ -1,0 +1,338 @@
+"""The ``mcap`` source and sink: MCAP files, ROS 2 profile (interfaces.md §5, docs/formats.md).
+
+The topic <-> field mapping, the join of several topics into one stream and the write
+plan are shared with the ``rosbag`` plugins (:mod:`imupipe.formats.log_streams`); this
+module only knows how to look into an MCAP file and how to stream its messages.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field as ParamField
+
+from imupipe.formats import log_streams as ls
+from imupipe.formats.mcap_read import Channel, McapError, McapScan
+from imupipe.formats.mcap_write import McapLogWriter
+from imupipe.hookspecs import hookimpl
+from imupipe.pipeline.batch import Batch
+from imupipe.pipeline.build import ParamError
+from imupipe.pipeline.plugin import Sink, Source
+from imupipe.pipeline.schema import Schema
+
+_ENCODINGS = {"cdr": 2, "ros1": 1}
+
+
+def _summary(path: Path) -> Any | None:
+    """The summary section (schemas, channels, statistics) via the mcap package, or None."""
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as f:
+            return make_reader(f).get_summary()
+    except Exception:  # no/partial summary, truncated file: the scan decides
+        return None
+
+
+def _channel_topic(
+    topic: str, encoding: str, metadata: Mapping[str, str], schema: Any | None
+) -> ls.LogTopic:
+    """A LogTopic for one channel (schema: anything with .name/.encoding/.data)."""
+    msgtype = ls.norm_type(schema.name) if schema is not None else None
+    t = ls.LogTopic(topic, msgtype)
+    if schema is None:
+        t.reason = "its channel has no schema"
+    elif msgtype not in ls.rc.SUPPORTED_MSGTYPES:
+        t.reason = f"{schema.name} is not an IMU message type"
+    elif encoding not in _ENCODINGS:
+        t.reason = f"message encoding {encoding!r} (imupipe decodes cdr and ros1)"
+    elif (
+        msgtype.startswith(ls.msgs.PACKAGE + "/")
+        and schema.data
+        and not ls.same_definition(bytes(schema.data).decode("utf-8", "replace"), msgtype)
+    ):
+        t.reason = f"its {msgtype} schema differs from imupipe's definition"
+    else:
+        t.ros_version = _ENCODINGS[encoding]
+    fields = metadata.get(ls.META_FIELDS)
+    if fields is not None:
+        t.recorded = tuple(f for f in fields.split(",") if f)
+    return t
+
+
+def mcap_inventory(path: Path) -> ls.LogInventory:
+    """Topics, types and counts of an MCAP file: the summary if there is one, plus a
+    bounded scan from the start (channels, and a peek at the first messages of IMU
+    topics that imupipe did not write)."""
+    inv = ls.LogInventory(str(path), "mcap", {})
+    summary = _summary(path)
+    recorded_schema: list | None = None
+    by_channel: dict[int, ls.LogTopic] = {}
+
+    def add(cid: int, topic: str, encoding: str, metadata, schema) -> ls.LogTopic:
+        nonlocal recorded_schema
+        t = _channel_topic(topic, encoding, metadata, schema)
+        have = inv.topics.get(topic)
+        if have is None or (not have.is_imu and t.decodable):
+            inv.topics[topic] = t
+        elif have.msgtype != t.msgtype and t.decodable:
+            inv.warnings.append(
+                f"topic {topic!r} has channels of types {have.msgtype} and {t.msgtype}; "
+                f"reading the {have.msgtype} ones"
+            )
+        if recorded_schema is None:
+            recorded_schema = ls.parse_schema_meta(metadata.get(ls.META_SCHEMA))
+        by_channel[cid] = inv.topics[topic]
+        return inv.topics[topic]
+
+    counts_known = False
+    if summary is not None and summary.channels:
+        for cid, ch in summary.channels.items():
+            add(cid, ch.topic, ch.message_encoding, ch.metadata, summary.schemas.get(ch.schema_id))
+        if summary.statistics is not None:
+            counts_known = True
+            for cid, k in summary.statistics.channel_message_counts.items():
+                if cid in by_channel:
+                    t = by_channel[cid]
+                    t.count = (t.count or 0) + k
+    need_peek = {t.topic for t in inv.topics.values() if t.is_imu and t.recorded is None}
+    complete = summary is not None and bool(summary.channels)
+    if complete and not need_peek:
+        if not counts_known:
+            for t in inv.topics.values():
+                t.count = None
+        inv.recorded_schema = recorded_schema
+        return inv
+
+    # bounded scan from the start
+    try:
+        scan = McapScan(path, topics=None if not complete else need_peek)
+    except McapError as exc:
+        raise ParamError("path", str(exc)) from None
+    counted: dict[str, int] = {}
+    seen: dict[int, ls.LogTopic | None] = {}
+    n = 0
+    try:
+        for m in scan:
+            ch: Channel = m[0]
+            counted[ch.topic] = counted.get(ch.topic, 0) + 1
+            key = id(ch)
+            if key not in seen:
+                if ch.id not in by_channel:
+                    add(ch.id, ch.topic, ch.message_encoding, ch.metadata, m[1])
+                t = inv.topics[ch.topic]
+                same = m[1] is not None and ls.norm_type(m[1].name) == t.msgtype
+                seen[key] = t if same and t.recorded is None and t.is_imu else None
+            t = seen[key]
+            if t is not None and len(t.sample) < ls.PEEK_MESSAGES:
+                t.sample.append(m[5])
+            n += 1
+            if n >= ls.SCAN_LIMIT:
+                break
+            if complete and all(len(inv.topics[x].sample) >= ls.PEEK_MESSAGES for x in need_peek):
+                break
+        for cid, ch in scan.channels.items():  # channels without messages (so far)
+            if cid not in by_channel:
+                add(cid, ch.topic, ch.message_encoding, ch.metadata, scan.schemas.get(ch.schema_id))
+        done = scan.done
+    finally:
+        scan.close()
+    if not counts_known:
+        for topic, t in inv.topics.items():
+            t.count = counted.get(topic, 0) if done and not complete else None
+    inv.complete = complete or done
+    inv.recorded_schema = recorded_schema
+    return inv
+
+
+class McapSourceParams(ls.LogSourceParams):
+    pass
+
+
+class McapSource(Source):
+    """Reads the imupipe topics (interfaces.md §5) and the standard sensor_msgs topics of
+    any MCAP file (ROS 2 cdr or ROS 1 encoding) into one stream: one row per message of
+    the primary topic (the Imu topic, else /imupipe/raw), the other topics joined by
+    header stamp (join: latest or exact). Damaged and truncated files give every
+    complete message, with a warning."""
+
+    name = "mcap"
+    summary = "Read IMU topics from an MCAP file (any valid MCAP, also truncated ones)"
+    Params = McapSourceParams
+
+    def __init__(self, params: McapSourceParams, ctx):
+        super().__init__(params, ctx)
+        self.path = Path(params.path)
+        self.plan: ls.ReadPlan | None = None
+        self.inventory: ls.LogInventory | None = None
+        self._merger: ls.StreamMerger | None = None
+        self._scan: McapScan | None = None
+
+    def input_paths(self) -> list[Path]:
+        return [self.path]
+
+    def _plan(self) -> ls.ReadPlan:
+        if self.plan is None:
+            if not self.path.is_file():
+                raise ParamError("path", f"no such file: {self.path}")
+            self.inventory = mcap_inventory(self.path)
+            self.plan = ls.plan_read(self.inventory, self.params)
+        return self.plan
+
+    def schema(self) -> Schema:
+        return self._plan().schema
+
+    def total_hint(self) -> int | None:
+        plan = self._plan()
+        assert self.inventory is not None
+        return self.inventory.topics[plan.primary.topic].count
+
+    def batches(self, batch_size: int) -> Iterator[Batch]:
+        plan = self._plan()
+        p = self.params
+        self._merger = merger = ls.StreamMerger(
+            plan,
+            batch_size=batch_size,
+            join=p.join,
+            max_age_s=p.max_age,
+            reorder_window_s=p.reorder_window,
+            logger=self.ctx.log,
+        )
+        self._scan = scan = McapScan(self.path, topics=plan.topic_names())
+        wanted = {t.topic: (t.msgtype, t.ros_version) for t in plan.topics}
+        feeds: dict[int, tuple[Any, Any] | None] = {}
+        try:
+            last = None
+            feed = None
+            k = 0
+            for m in scan:
+                ch = m[0]
+                if ch is not last:
+                    last = ch
+                    key = id(ch)
+                    if key not in feeds:
+                        sch, want = m[1], wanted.get(ch.topic)
+                        ok = (
+                            want is not None
+                            and sch is not None
+                            and ls.norm_type(sch.name) == want[0]
+                            and _ENCODINGS.get(ch.message_encoding) == want[1]
+                        )
+                        feeds[key] = merger.appenders(ch.topic) if ok else None
+                    feed = feeds[key]
+                if feed is None:
+                    continue
+                feed[0](m[3])
+                feed[1](m[5])
+                k += 1
+                if k >= batch_size:
+                    k = 0
+                    yield from merger.ready()
+            yield from merger.finish(scan.truncated)
+            merger.report()
+        finally:
+            scan.close()
+        for w in scan.warnings:
+            self.ctx.log.warning("%s: %s", self.path, w)
+
+    def stats(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        if self._merger is not None:
+            out.update(self._merger.stats())
+        if self._scan is not None and self._scan.truncated:
+            out["truncated_at"] = self._scan.truncated_at
+        return out
+
+    def close(self) -> None:
+        if self._scan is not None:
+            self._scan.close()
+
+
+class McapSinkParams(ls.LogSinkParams):
+    compression: Literal["zstd", "lz4", "none"] = ParamField(
+        "zstd", description="chunk compression"
+    )
+    chunk_size: int = ParamField(1 << 20, gt=0, description="uncompressed bytes per chunk")
+    flush_interval: float | None = ParamField(
+        2.0,
+        ge=0,
+        description="close the chunk and flush the file every this many seconds (a live "
+        "recording that crashes loses at most this much); null: only when a chunk is full",
+    )
+
+
+class McapSink(Sink):
+    """Writes MCAP (ROS 2 profile, zstd chunks, indexes, statistics, summary) with the
+    topics of interfaces.md §5: raw lsb fields to /imupipe/raw; physical accel/gyro to
+    /imu/data_raw (/imu/data with orientation when there is a dcm); mag to /imu/mag;
+    temp to /imu/temperature; dcm/angles/angles2 to /imupipe/attitude. header.stamp and
+    publish time are t_ns; the log time is t_host_ns when the stream has it. The file
+    is written as <path>.part and renamed when complete."""
+
+    name = "mcap"
+    summary = "Write MCAP (ROS 2 profile: sensor_msgs + imupipe_msgs topics)"
+    Params = McapSinkParams
+    max_inputs = 1
+
+    def __init__(self, params: McapSinkParams, ctx):
+        super().__init__(params, ctx)
+        self.path = Path(params.path)
+        self.plan: ls.WritePlan | None = None
+        self._w: McapLogWriter | None = None
+        self.rows = 0
+        if self.path.is_dir():
+            raise ParamError("path", f"{self.path} is a folder, not an MCAP file")
+
+    def output_paths(self) -> list[Path]:
+        return [self.path]
+
+    def accept(self, schemas: Mapping[str, Schema]) -> None:
+        (schema,) = schemas.values()
+        self.plan = ls.plan_write(schema, self.params.fields, self.ctx.log)
+        self.schemas = dict(schemas)
+
+    def open(self) -> None:
+        assert self.plan is not None
+        p = self.params
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        w = McapLogWriter(
+            self.path,
+            chunk_size=p.chunk_size,
+            compression=p.compression,
+            flush_interval_s=p.flush_interval,
+            overwrite=True,
+        )
+        w.open()
+        self._w = w
+        for topic in self.plan.topics:
+            w.add_channel(topic, metadata=self.plan.channel_metadata(topic))
+
+    def write(self, batch: Batch, input_id: str) -> None:
+        assert self._w is not None and self.plan is not None
+        fields, log_time = ls.encode_fields(batch, self.plan)
+        for topic, names in self.plan.topics.items():
+            self._w.write_fields(
+                topic,
+                batch.t_ns,
+                {n: fields[n] for n in names},
+                self.plan.units,
+                log_time_ns=log_time,
+                frame_id=self.params.frame_id,
+            )
+        self.rows += len(batch)
+
+    def close(self) -> None:
+        if self._w is not None:
+            w, self._w = self._w, None
+            w.close()
+
+    def stats(self) -> dict[str, Any]:
+        return {"rows": self.rows, "path": str(self.path)}
+
+
+@hookimpl
+def imupipe_register_plugins(register):
+    register(McapSource)
+    register(McapSink)

@@ -1,0 +1,292 @@
+"""The ``rosbag`` source and sink: ROS 1 ``.bag`` files and ROS 2 bag folders.
+
+Same topics, types and field mapping as the ``mcap`` plugins (interfaces.md §5; the
+shared logic is :mod:`imupipe.formats.log_streams`); the bag I/O is
+:mod:`imupipe.formats.rosbag_io` (rosbags underneath, sqlite3 or mcap storage).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field as ParamField
+from ruamel.yaml import YAML
+
+from imupipe.formats import log_streams as ls
+from imupipe.formats.rosbag_io import BagWriter, bag_topics, iter_messages
+from imupipe.hookspecs import hookimpl
+from imupipe.pipeline.batch import Batch
+from imupipe.pipeline.build import ParamError
+from imupipe.pipeline.plugin import Sink, Source
+from imupipe.pipeline.schema import Schema
+
+_STORAGE_SUFFIXES = (".db3", ".mcap")
+
+
+def resolve_bag(path: Path) -> tuple[str, Path, dict[str, str]]:
+    """(kind "bag"/"ros2", what rosbags opens, ROS 2 custom_data) of a bag path.
+
+    A ROS 2 bag folder needs ``metadata.yaml``; a folder without it but with exactly
+    one storage file (``*.db3`` / ``*.mcap``) is read from that file."""
+    if path.is_dir():
+        meta = path / "metadata.yaml"
+        if meta.is_file():
+            custom: dict[str, str] = {}
+            try:
+                doc = YAML(typ="safe").load(meta.read_text(encoding="utf-8")) or {}
+                info = doc.get("rosbag2_bagfile_information", {}) or {}
+                custom = {str(k): str(v) for k, v in (info.get("custom_data") or {}).items()}
+            except Exception:  # a broken metadata.yaml: rosbags reports it when opening
+                pass
+            return "ros2", path, custom
+        files = sorted(p for p in path.iterdir() if p.suffix in _STORAGE_SUFFIXES)
+        if len(files) == 1:
+            return "ros2", files[0], {}
+        if not files:
+            raise ParamError("path", f"{path} is a folder without metadata.yaml: not a ROS 2 bag")
+        raise ParamError(
+            "path",
+            f"{path} has no metadata.yaml and {len(files)} storage files; "
+            "recreate it with 'ros2 bag reindex'",
+        )
+    if not path.exists():
+        raise ParamError("path", f"no such file or folder: {path}")
+    if path.suffix in _STORAGE_SUFFIXES:
+        return "ros2", path, {}
+    with path.open("rb") as f:
+        head = f.read(13)
+    if path.suffix == ".bag" or head == b"#ROSBAG V2.0\n":
+        return "bag", path, {}
+    raise ParamError("path", f"{path} is neither a ROS 1 .bag file nor a ROS 2 bag folder")
+
+
+def bag_inventory(path: Path) -> tuple[ls.LogInventory, Path]:
+    """The topics of a bag (counts from its index/metadata) and the path to open."""
+    kind, target, custom = resolve_bag(path)
+    ros_version = 1 if kind == "bag" else 2
+    try:
+        topics = bag_topics(target)
+    except (OSError, ValueError, KeyError) as exc:
+        raise ParamError("path", f"{path}: cannot read the bag ({exc})") from None
+    except Exception as exc:  # rosbags' ReaderError and friends
+        raise ParamError("path", f"{path}: cannot read the bag ({exc})") from None
+    inv = ls.LogInventory(str(path), kind, {})
+    recorded_topics: dict[str, list[str]] = {}
+    if ls.META_TOPICS in custom:
+        try:
+            import json
+
+            recorded_topics = {
+                str(k): list(v) for k, v in json.loads(custom[ls.META_TOPICS]).items()
+            }
+        except (ValueError, TypeError, AttributeError):
+            recorded_topics = {}
+    inv.recorded_schema = ls.parse_schema_meta(custom.get(ls.META_SCHEMA))
+    for name, bt in topics.items():
+        msgtype = ls.norm_type(bt.msgtype)
+        t = ls.LogTopic(name, msgtype, count=bt.count)
+        if msgtype not in ls.rc.SUPPORTED_MSGTYPES:
+            t.reason = f"{bt.msgtype} is not an IMU message type"
+        elif not bt.decodable:
+            t.reason = f"its {msgtype} definition differs from imupipe's"
+        else:
+            t.ros_version = ros_version
+        if name in recorded_topics:
+            t.recorded = tuple(recorded_topics[name])
+        inv.topics[name] = t
+    need = {t.topic for t in inv.topics.values() if t.is_imu and t.recorded is None}
+    if need:
+        n = 0
+        gen = iter_messages(target, need)
+        try:
+            for m in gen:
+                t = inv.topics[m.topic]
+                if len(t.sample) < ls.PEEK_MESSAGES and ls.norm_type(m.msgtype) == t.msgtype:
+                    t.sample.append(bytes(m.data))
+                n += 1
+                if n >= ls.SCAN_LIMIT or all(
+                    len(inv.topics[x].sample) >= ls.PEEK_MESSAGES for x in need
+                ):
+                    break
+        finally:
+            gen.close()
+    return inv, target
+
+
+class RosbagSourceParams(ls.LogSourceParams):
+    pass
+
+
+class RosbagSource(Source):
+    """Reads the imupipe topics (interfaces.md §5) and standard sensor_msgs topics of a
+    ROS 1 .bag or a ROS 2 bag folder (sqlite3 or mcap storage) into one stream, exactly
+    like the mcap source: one row per message of the primary topic, the other topics
+    joined by header stamp."""
+
+    name = "rosbag"
+    summary = "Read IMU topics from a ROS 1 .bag or a ROS 2 bag folder"
+    Params = RosbagSourceParams
+
+    def __init__(self, params: RosbagSourceParams, ctx):
+        super().__init__(params, ctx)
+        self.path = Path(params.path)
+        self.plan: ls.ReadPlan | None = None
+        self.inventory: ls.LogInventory | None = None
+        self._target: Path | None = None
+        self._merger: ls.StreamMerger | None = None
+
+    def input_paths(self) -> list[Path]:
+        if self.path.is_dir():
+            return [self.path, *sorted(self.path.iterdir())]
+        return [self.path]
+
+    def _plan(self) -> ls.ReadPlan:
+        if self.plan is None:
+            self.inventory, self._target = bag_inventory(self.path)
+            self.plan = ls.plan_read(self.inventory, self.params)
+        return self.plan
+
+    def schema(self) -> Schema:
+        return self._plan().schema
+
+    def total_hint(self) -> int | None:
+        plan = self._plan()
+        assert self.inventory is not None
+        return self.inventory.topics[plan.primary.topic].count
+
+    def batches(self, batch_size: int) -> Iterator[Batch]:
+        plan = self._plan()
+        p = self.params
+        self._merger = merger = ls.StreamMerger(
+            plan,
+            batch_size=batch_size,
+            join=p.join,
+            max_age_s=p.max_age,
+            reorder_window_s=p.reorder_window,
+            logger=self.ctx.log,
+        )
+        assert self._target is not None
+        wanted = {t.topic: t.msgtype for t in plan.topics}
+        norm: dict[str, str | None] = {}
+
+        def messages() -> Iterator[tuple[str, int, bytes]]:
+            gen = iter_messages(self._target, list(wanted))
+            try:
+                for m in gen:
+                    mt = norm.get(m.msgtype)
+                    if mt is None:
+                        mt = norm[m.msgtype] = ls.norm_type(m.msgtype)
+                    if wanted[m.topic] == mt:
+                        yield m.topic, m.log_time_ns, m.data
+            finally:
+                gen.close()
+
+        yield from ls.merge_messages(messages(), merger)
+
+    def stats(self) -> dict[str, Any]:
+        return self._merger.stats() if self._merger is not None else {}
+
+
+class RosbagSinkParams(ls.LogSinkParams):
+    format: Literal["bag", "ros2"] | None = ParamField(
+        None, description="'bag' (ROS 1) or 'ros2' (bag folder); default: bag for *.bag"
+    )
+    storage: Literal["sqlite3", "mcap"] = ParamField("sqlite3", description="ROS 2 storage plugin")
+    compression: Literal["none", "lz4", "bz2", "zstd"] | None = ParamField(
+        None,
+        description="ROS 1: none, lz4 or bz2 chunks; ROS 2: none or zstd; default: none "
+        "(zstd chunks for ROS 2 mcap storage)",
+    )
+
+
+class RosbagSink(Sink):
+    """Writes a ROS 1 .bag or a ROS 2 bag folder with the topics of interfaces.md §5
+    (the same as the mcap sink), ROS 1 / ROS 2 message definitions embedded. The bag
+    time is t_host_ns when the stream has it, else t_ns; header stamps are t_ns. The
+    output appears only when complete (written as <path>.part, then renamed)."""
+
+    name = "rosbag"
+    summary = "Write a ROS 1 .bag or a ROS 2 bag folder (sqlite3 or mcap storage)"
+    Params = RosbagSinkParams
+    max_inputs = 1
+
+    def __init__(self, params: RosbagSinkParams, ctx):
+        super().__init__(params, ctx)
+        self.path = Path(params.path)
+        fmt = params.format or ("bag" if self.path.suffix == ".bag" else "ros2")
+        self.kind = "ros1" if fmt == "bag" else "ros2"
+        comp = params.compression
+        if self.kind == "ros1" and comp == "zstd":
+            raise ParamError("compression", "ROS 1 bags compress with lz4 or bz2, not zstd")
+        if self.kind == "ros2" and comp in ("lz4", "bz2"):
+            raise ParamError("compression", f"ROS 2 bags compress with zstd, not {comp}")
+        self.compression = "default" if comp is None else (None if comp == "none" else comp)
+        if self.path.is_dir():
+            if self.kind == "ros1":
+                raise ParamError("path", f"{self.path} is a folder, not a .bag file")
+            if any(self.path.iterdir()) and not (self.path / "metadata.yaml").exists():
+                raise ParamError(
+                    "path", f"refusing to replace {self.path}: a folder that is not a ROS 2 bag"
+                )
+        elif self.path.exists() and self.kind == "ros2":
+            raise ParamError("path", f"{self.path} is a file; a ROS 2 bag is a folder")
+        self.plan: ls.WritePlan | None = None
+        self._w: BagWriter | None = None
+        self.rows = 0
+
+    def output_paths(self) -> list[Path]:
+        if self.path.is_dir():
+            return [self.path, *sorted(self.path.iterdir())]
+        return [self.path]
+
+    def accept(self, schemas: Mapping[str, Schema]) -> None:
+        (schema,) = schemas.values()
+        self.plan = ls.plan_write(schema, self.params.fields, self.ctx.log)
+        self.schemas = dict(schemas)
+
+    def open(self) -> None:
+        assert self.plan is not None
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        w = BagWriter(
+            self.path,
+            kind=self.kind,  # type: ignore[arg-type]
+            storage=self.params.storage,
+            compression=self.compression,
+            overwrite=True,
+        )
+        w.open()
+        self._w = w
+        for topic in self.plan.topics:
+            w.add_topic(topic)
+        w.set_custom_data(ls.META_SCHEMA, self.plan.schema_json())
+        w.set_custom_data(ls.META_TOPICS, self.plan.topics_json())
+
+    def write(self, batch: Batch, input_id: str) -> None:
+        assert self._w is not None and self.plan is not None
+        fields, log_time = ls.encode_fields(batch, self.plan)
+        for topic, names in self.plan.topics.items():
+            self._w.write_fields(
+                topic,
+                batch.t_ns,
+                {n: fields[n] for n in names},
+                self.plan.units,
+                log_time_ns=log_time,
+                frame_id=self.params.frame_id,
+            )
+        self.rows += len(batch)
+
+    def close(self) -> None:
+        if self._w is not None:
+            w, self._w = self._w, None
+            w.close()
+
+    def stats(self) -> dict[str, Any]:
+        return {"rows": self.rows, "path": str(self.path)}
+
+
+@hookimpl
+def imupipe_register_plugins(register):
+    register(RosbagSource)
+    register(RosbagSink)
