@@ -7,7 +7,17 @@ from typing import Annotated
 import typer
 
 from imupipe import __version__
-from imupipe.cli import plugins, run, validate
+from imupipe.cli import (
+    convert,
+    emulate,
+    evaluate,
+    info,
+    plot,
+    plugins,
+    record,
+    run,
+    validate,
+)
 from imupipe.cli.common import setup_logging
 
 app = typer.Typer(
@@ -40,7 +50,13 @@ def main_options(
 
 app.command("run")(run.run)
 app.command("validate")(validate.validate)
+app.command("convert")(convert.convert)
+app.command("info")(info.info)
+app.command("plot")(plot.plot)
 app.add_typer(plugins.app, name="plugins")
+app.command("record")(record.record)
+app.command("emulate")(emulate.emulate)
+app.command("evaluate")(evaluate.evaluate)
 
 
 def main() -> None:
