@@ -23,11 +23,11 @@ from __future__ import annotations
 import inspect
 import re
 import sys
-import types
-import typing
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+from imupipe.pipeline.params import nested_models, type_text
 
 DOCS = Path(__file__).resolve().parent
 REPO = DOCS.parent
@@ -86,38 +86,6 @@ def own_doc(obj: Any) -> str:
     """``obj``'s own docstring (not one inherited from a base class), cleaned."""
     doc = obj.__dict__.get("__doc__") if isinstance(obj, type) else obj.__doc__
     return inspect.cleandoc(doc) if doc else ""
-
-
-def type_text(ann: Any) -> str:
-    """A readable type: ``float | list[float]``, ``'exact' | 'float_ms'``, ``Path``."""
-    if ann is type(None):
-        return "None"
-    if ann is Ellipsis:
-        return "..."
-    origin, args = typing.get_origin(ann), typing.get_args(ann)
-    if origin is typing.Annotated:
-        return type_text(args[0])
-    if origin in (typing.Union, types.UnionType):
-        return " | ".join(type_text(a) for a in args)
-    if origin is typing.Literal:
-        return " | ".join(repr(a) for a in args)
-    if origin is not None:
-        name = getattr(origin, "__name__", str(origin))
-        return f"{name}[{', '.join(type_text(a) for a in args)}]" if args else name
-    if isinstance(ann, type):
-        return ann.__name__
-    return str(ann).replace("typing.", "")
-
-
-def nested_models(ann: Any) -> Iterator[type]:
-    """pydantic models inside an annotation (``LinearScale | None`` -> LinearScale)."""
-    from pydantic import BaseModel
-
-    if isinstance(ann, type) and issubclass(ann, BaseModel):
-        yield ann
-        return
-    for a in typing.get_args(ann):
-        yield from nested_models(a)
 
 
 def default_text(info: Any) -> str:

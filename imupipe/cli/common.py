@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import traceback
 from collections.abc import Callable
@@ -44,6 +45,8 @@ def guarded(fn: Callable[[], T]) -> T:
     """Run ``fn``; turn imupipe errors into one clear stderr line and the right exit code."""
     try:
         return fn()
+    except BrokenPipeError:
+        _quiet_broken_pipe()
     except GraphError as exc:
         for d in exc.diagnostics:
             err(str(d))
@@ -51,6 +54,8 @@ def guarded(fn: Callable[[], T]) -> T:
         err(f"imupipe: {n} problem{'s' if n != 1 else ''} found; nothing was run")
         raise typer.Exit(exc.exit_code) from None
     except ImupipeError as exc:
+        if isinstance(getattr(exc, "cause", None), BrokenPipeError):
+            _quiet_broken_pipe()  # e.g. `imupipe run ... | head`: the reader left
         if State.debug:
             traceback.print_exc()
         err(f"imupipe: error: {exc}")
@@ -64,6 +69,13 @@ def guarded(fn: Callable[[], T]) -> T:
         where = f": {exc.filename}" if exc.filename else ""
         err(f"imupipe: error: {exc.strerror or exc}{where}")
         raise typer.Exit(1) from None
+
+
+def _quiet_broken_pipe() -> None:
+    """The reader of stdout went away: stop quietly, like other Unix tools."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    raise typer.Exit(0)
 
 
 def load_and_build(graph: Path, overrides: list[str] | None) -> BuiltGraph:

@@ -23,6 +23,16 @@ def _table(rows: list[list[str]]) -> str:
     )
 
 
+def _print_params(rows: list[dict], indent: str) -> None:
+    for row in rows:
+        typer.echo(f"{indent}{row['name']}: {row['type']} = {row['default']}")
+        if row["doc"]:
+            typer.echo(f"{indent}    {row['doc']}")
+        for model in row["nested"]:
+            typer.echo(f"{indent}    {model.__name__}:")
+            _print_params(describe_params(model), indent + "      ")
+
+
 @app.callback(invoke_without_command=True)
 def list_plugins(
     ctx: typer.Context,
@@ -93,9 +103,6 @@ def show(
                 typer.echo("  adds:  " + ", ".join(f"{f} [{u}]" for f, u in p.cls.adds.items()))
             params = describe_params(p.cls.Params)
             typer.echo("  parameters:" if params else "  parameters: none")
-            for row in params:
-                typer.echo(f"    {row['name']}: {row['type']} = {row['default']}")
-                if row["doc"]:
-                    typer.echo(f"        {row['doc']}")
+            _print_params(params, "    ")
 
     guarded(go)

@@ -7,7 +7,9 @@ folder, so a graph runs the same from any working directory.
 
 from __future__ import annotations
 
-import re
+import types
+import typing
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -35,13 +37,40 @@ def _resolve_path(value: Path, info: ValidationInfo) -> Path:
 FilePath = Annotated[Path, AfterValidator(_resolve_path)]
 
 
+def type_text(ann: Any) -> str:
+    """A readable type: ``float | list[float]``, ``'exact' | 'float_ms'``, ``Path``."""
+    if ann is type(None):
+        return "None"
+    if ann is Ellipsis:
+        return "..."
+    origin, args = typing.get_origin(ann), typing.get_args(ann)
+    if origin is typing.Annotated:
+        return type_text(args[0])
+    if origin in (typing.Union, types.UnionType):
+        return " | ".join(type_text(a) for a in args)
+    if origin is typing.Literal:
+        return " | ".join(repr(a) for a in args)
+    if origin is not None:
+        name = getattr(origin, "__name__", str(origin))
+        return f"{name}[{', '.join(type_text(a) for a in args)}]" if args else name
+    if isinstance(ann, type):
+        return ann.__name__
+    return str(ann).replace("typing.", "")
+
+
+def nested_models(ann: Any) -> Iterator[type[BaseModel]]:
+    """pydantic models inside an annotation (``LinearScale | None`` -> LinearScale)."""
+    if isinstance(ann, type) and issubclass(ann, BaseModel):
+        yield ann
+        return
+    for a in typing.get_args(ann):
+        yield from nested_models(a)
+
+
 def describe_params(model: type[BaseModel]) -> list[dict[str, Any]]:
-    """Name, type, default and doc of every parameter, for ``imupipe plugins show``."""
+    """Name, type, default, doc and nested models of every parameter (``plugins show``)."""
     rows = []
     for name, info in model.model_fields.items():
-        annotation = info.annotation
-        type_text = getattr(annotation, "__name__", None) or str(annotation)
-        type_text = re.sub(r"\b(?:[a-z_][a-z0-9_]*\.)+(?=[A-Za-z_])", "", type_text)
         if info.is_required():
             default = "required"
         elif info.default_factory is not None:
@@ -49,6 +78,12 @@ def describe_params(model: type[BaseModel]) -> list[dict[str, Any]]:
         else:
             default = repr(info.default)
         rows.append(
-            {"name": name, "type": type_text, "default": default, "doc": info.description or ""}
+            {
+                "name": name,
+                "type": type_text(info.annotation),
+                "default": default,
+                "doc": info.description or "",
+                "nested": list(nested_models(info.annotation)),
+            }
         )
     return rows

@@ -234,8 +234,15 @@ def test_page_examples_run(page: Path, page_results):
             "<!-- no-test: reason --> if it cannot run):\n\n" + "\n\n".join(failures),
             pytrace=False,
         )
-    if ran == 0:
-        pytest.skip("no runnable examples on this page")
+    # A page with nothing runnable (only prose, or only board commands) passes vacuously;
+    # the pages users start from must have examples, checked below.
+
+
+def test_the_entry_pages_have_runnable_examples(page_results):
+    for name in ("README.md", "docs/first-run.md", "docs/formats.md"):
+        page = REPO / name
+        assert page in page_results, name
+        assert page_results[page][1] > 0, f"{name}: no example ran"
 
 
 # ------------------------------------------------------------- the parser itself
