@@ -21,8 +21,6 @@ not see) and ``(gain·raw/ref − offset)·sign·1.16/1.08`` (mag), up to float6
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 __all__ = [
@@ -116,11 +114,14 @@ class MeanOffsetEstimator:
             return 0
         rows = np.asarray(x, dtype=np.float64).reshape(-1, self.width)
         take = min(len(rows), self.samples - self.seen)
-        for row in rows[:take].tolist():
-            if all(math.isfinite(v) for v in row):
-                for c in range(self.width):
-                    self._sum[c] = self._sum[c] + row[c]
-                self.used += 1
+        window = rows[:take]
+        good = window[np.isfinite(window).all(axis=1)]
+        if len(good):
+            # np.add.accumulate adds strictly in order (no pairwise summation), so this
+            # is the sample-by-sample sum, bit for bit, whatever the batch split.
+            seq = np.concatenate([np.array([self._sum], dtype=np.float64), good])
+            self._sum = np.add.accumulate(seq, axis=0)[-1].tolist()
+            self.used += len(good)
         self.seen += take
         if self.seen >= self.samples:
             if self.used == 0:

@@ -3,8 +3,12 @@
 Writing is exact and fast: floats use the shortest representation that reads back
 to the same float64 (Python's ``repr``), produced in bulk by orjson and patched
 row by row only where ``repr`` would differ (exponents, non-finite values,
-missing cells). Reading parses whole chunks of lines with numpy's C parser and
-falls back to a careful per-line parser, which also locates bad rows.
+missing cells); the cells are joined into lines by a numba kernel on long streams
+(per-row Python otherwise). Reading takes the file in blocks of whole lines
+(:func:`iter_blocks`) and parses each block at once, with no Python object per line:
+integer-only CSV (raw recordings) with a numba kernel on long files, anything else with
+numpy's C parser; a block that either refuses goes to a careful per-line parser, which
+also locates bad rows. Both ways give the same bytes and arrays.
 """
 
 from __future__ import annotations
@@ -155,6 +159,52 @@ class ChunkParser:
         self.delimiter = delimiter
         self._struct = np.dtype([(f"c{j}", d) for j, d in enumerate(self.dtypes)])
 
+    @property
+    def all_int(self) -> bool:
+        return all(d == INT for d in self.dtypes)
+
+    def parse_block(
+        self, data: bytes, first_line: int, lines: int | None = None, *, compiled: bool = False
+    ) -> Iterator[tuple[list[np.ndarray], np.ndarray | None, int, np.ndarray | None]]:
+        """Parse whole lines (``data``, UTF-8, ``lines`` of them, from
+        :func:`iter_blocks`): yields ``(columns, presence mask or None, line number of the
+        first row, the (rows, width) table the columns are views of, or None)``, usually
+        once for the whole block, with no Python object per line.
+        ``compiled``: parse an integer-only CSV with the numba kernel (else numpy's C
+        reader). A block with blank lines, empty cells or anything odd is parsed line by
+        line as before (:meth:`parse`), which also names the file and line of a bad cell."""
+        if lines is None:
+            lines = data.count(b"\n")
+        if compiled and lines and self.all_int and len(self.delimiter) == 1:
+            from imupipe.algorithm.dcm import jit_kernel
+
+            # The kernel refuses blank lines itself (no has_blank_lines scan needed).
+            out = np.empty((lines, self.width), np.int64)
+            got = jit_kernel(_parse_int_rows)(
+                np.frombuffer(data, np.uint8), self.width, ord(self.delimiter), out
+            )
+            if got == lines:
+                yield [out[:, j] for j in range(self.width)], None, first_line, out
+                return
+        elif lines and not has_blank_lines(data):
+            try:
+                table = np.loadtxt(
+                    io.StringIO(data.decode("utf-8"), newline=""),
+                    delimiter=self.delimiter,
+                    dtype=self._struct,
+                    comments=None,
+                    ndmin=1,
+                )
+                if table.shape[0] == lines:
+                    yield [table[f"c{j}"] for j in range(self.width)], None, first_line, None
+                    return
+            except ValueError:
+                pass
+        text = io.StringIO(data.decode("utf-8"), newline="")
+        for chunk, first, _ in iter_line_chunks(text, 1 << 16, first_line):
+            cols, present = self.parse(chunk, first)
+            yield cols, present, first, None
+
     def parse(
         self, lines: list[str], first_line: int
     ) -> tuple[list[np.ndarray], np.ndarray | None]:
@@ -199,6 +249,94 @@ class ChunkParser:
         return values, present
 
 
+#: Bytes read from a CSV file at a time by :func:`iter_blocks` (cut at a line end).
+BLOCK_BYTES = 1 << 20
+
+
+def iter_blocks(handle, first_line: int, block_bytes: int = BLOCK_BYTES):
+    """Yield ``(data, first line number, line count, unterminated)`` from a binary file
+    handle positioned at a line start: ``data`` is whole lines (each ending in
+    ``\\n``), about ``block_bytes`` of them; the last block holds whatever follows the
+    last newline (``unterminated`` True: a crashed recorder's cut-off line)."""
+    lineno = first_line
+    rest = b""
+    while True:
+        chunk = handle.read(block_bytes)
+        if not chunk:
+            break
+        data = rest + chunk if rest else chunk
+        cut = data.rfind(b"\n") + 1
+        if cut == 0:
+            rest = data
+            continue
+        rest = data[cut:]
+        block = data[:cut] if cut < len(data) else data
+        lines = int(np.count_nonzero(np.frombuffer(block, np.uint8) == 10))
+        yield block, lineno, lines, False
+        lineno += lines
+    if rest:
+        yield rest, lineno, 0, True
+
+
+def has_blank_lines(data: bytes) -> bool:
+    """An empty line in ``data`` (whole lines)? Lines of only spaces are not looked for:
+    the fast parsers do not take them as rows, and a row count that falls short of the
+    line count sends the block to the careful parser all the same."""
+    return data.startswith((b"\n", b"\r\n")) or b"\n\n" in data or b"\n\r\n" in data
+
+
+def _parse_int_rows(buf, width, delim, out):  # pragma: no cover - compiled by numba
+    """Strict integer CSV: ``[+-]digits`` cells, ``delim`` between, ``\\n`` or
+    ``\\r\\n`` ends a row. Fills ``out`` (rows, width); returns the row count, or -1 for
+    anything else (an empty cell, a blank line, spaces, a float, an int64 overflow): the
+    caller then parses that block the careful way, which also locates errors."""
+    n = len(buf)
+    limit = 9223372036854775807
+    row = 0
+    col = 0
+    i = 0
+    while i < n:
+        c = buf[i]
+        neg = False
+        if c == 45:
+            neg = True
+            i += 1
+        elif c == 43:
+            i += 1
+        v = 0
+        digits = 0
+        while i < n:
+            d = buf[i] - 48
+            if d < 0 or d > 9:
+                break
+            if digits >= 18 and (digits >= 19 or v > (limit - d) // 10):
+                return -1
+            v = v * 10 + d
+            digits += 1
+            i += 1
+        if digits == 0 or i >= n or row >= out.shape[0]:
+            return -1
+        out[row, col] = -v if neg else v
+        c = buf[i]
+        i += 1
+        if c == delim:
+            col += 1
+            if col >= width:
+                return -1
+        elif c == 10 or c == 13:
+            if c == 13:
+                if i >= n or buf[i] != 10:
+                    return -1
+                i += 1
+            if col != width - 1:
+                return -1
+            row += 1
+            col = 0
+        else:
+            return -1
+    return row
+
+
 def iter_line_chunks(
     handle: io.TextIOBase, size: int, first_line: int
 ) -> Iterator[tuple[list[str], int, bool]]:
@@ -237,13 +375,37 @@ def _py_cell(value, is_int: bool, present: bool) -> str:
     return str(int(value)) if is_int else repr(float(value))
 
 
-def _json_rows(block: np.ndarray) -> list[bytes]:
-    text = orjson.dumps(np.ascontiguousarray(block), option=orjson.OPT_SERIALIZE_NUMPY)
-    return text[2:-2].split(b"],[")
+def _merge_json_rows(text, starts, closes, n, out):  # pragma: no cover - numba
+    """CSV lines from JSON arrays of rows: ``text`` holds one ``[[a,b],[c,d],...]`` per
+    column block (block ``b`` starts at ``starts[b]``; ``closes[b]`` indexes the
+    positions of its rows' ``]``), ``n`` rows each. Row ``i`` of the result is the
+    blocks' row ``i`` joined by commas. Fills ``out``; returns the ``n + 1`` row
+    offsets (the first 0)."""
+    k = len(starts)
+    ends = np.empty(n + 1, np.int64)
+    ends[0] = 0
+    o = 0
+    for r in range(n):
+        for b in range(k):
+            if b:
+                out[o] = 44
+                o += 1
+            stop = closes[b, r]
+            p = starts[b] + 2 if r == 0 else closes[b, r - 1] + 3
+            size = stop - p
+            out[o : o + size] = text[p:stop]
+            o += size
+        out[o] = 10
+        o += 1
+        ends[r + 1] = o
+    return ends
 
 
-def format_rows(batch: Batch, schema: Schema) -> bytes:
-    """The CSV data lines of ``batch`` (fields in ``schema`` order), as UTF-8 bytes."""
+def format_rows(batch: Batch, schema: Schema, *, compiled: bool = False) -> bytes:
+    """The CSV data lines of ``batch`` (fields in ``schema`` order), as UTF-8 bytes.
+
+    ``compiled``: join the cells with a numba kernel instead of per-row Python bytes
+    objects (the same bytes; for long streams, where numba's start-up pays off)."""
     n = len(batch)
     if n == 0:
         return b""
@@ -265,17 +427,44 @@ def format_rows(batch: Batch, schema: Schema) -> bytes:
             blocks[-1][1].append(col)
         else:
             blocks.append((is_int, [col]))
-    parts = []
+    texts = []
     for is_int, cols in blocks:
         block = np.concatenate(cols, axis=1) if len(cols) > 1 else cols[0]
         if not is_int:
             block = np.where(np.isfinite(block), block, 0.0)  # patched below
-        parts.append(_json_rows(block.astype(np.int64 if is_int else np.float64, copy=False)))
+        block = np.ascontiguousarray(block.astype(np.int64 if is_int else np.float64, copy=False))
+        texts.append(orjson.dumps(block, option=orjson.OPT_SERIALIZE_NUMPY))
+    if compiled:
+        return _merge_compiled(texts, n, special, batch, schema)
+    parts = [t[2:-2].split(b"],[") for t in texts]
     rows = parts[0] if len(parts) == 1 else [b",".join(r) for r in zip(*parts, strict=True)]
     if special.any():
         for i in np.flatnonzero(special):
             rows[i] = _slow_row(batch, schema, int(i)).encode()
     return b"\n".join(rows) + b"\n"
+
+
+def _merge_compiled(
+    texts: list[bytes], n: int, special: np.ndarray, batch: Batch, schema: Schema
+) -> bytes:
+    from imupipe.algorithm.dcm import jit_kernel
+
+    text = np.frombuffer(b"".join(texts), np.uint8)
+    starts = np.cumsum([0] + [len(t) for t in texts[:-1]], dtype=np.int64)
+    # the "]" closing each row: n per block, then the block's own closing "]"
+    closes = np.flatnonzero(text == 93).reshape(len(texts), n + 1)[:, :n]
+    out = np.empty(len(text), np.uint8)  # JSON spends at least as many bytes per row
+    ends = jit_kernel(_merge_json_rows)(text, starts, np.ascontiguousarray(closes), n, out)
+    if not special.any():
+        return out[: ends[n]].tobytes()
+    pieces: list[bytes] = []
+    done = 0
+    for i in np.flatnonzero(special).tolist():
+        pieces.append(out[ends[done] : ends[i]].tobytes())
+        pieces.append(_slow_row(batch, schema, i).encode() + b"\n")
+        done = i + 1
+    pieces.append(out[ends[done] : ends[n]].tobytes())
+    return b"".join(pieces)
 
 
 def _slow_row(batch: Batch, schema: Schema, i: int) -> str:

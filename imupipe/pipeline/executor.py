@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
+from imupipe.algorithm.dcm import expected_samples
 from imupipe.errors import Interrupted, NodeError
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import BuiltGraph
@@ -49,6 +50,19 @@ class Executor:
         self.progress = progress
         self._pending = {node_id: len(graph.spec.nodes[node_id].inputs) for node_id in graph.nodes}
 
+    def _expected_samples(self) -> int | None:
+        """The sources' announced length (``total_hint``), if every one announces it."""
+        total = 0
+        for src in self.graph.sources().values():
+            try:
+                hint = src.total_hint()
+            except Exception:  # a hint is only a hint
+                hint = None
+            if hint is None:
+                return None
+            total += int(hint)
+        return total
+
     def run(self) -> RunReport:
         report = RunReport()
         start = time.perf_counter()
@@ -56,7 +70,10 @@ class Executor:
         try:
             for node_id, sink in self.graph.sinks().items():
                 self._call(node_id, sink.open)
-            report.samples = self._pump()
+            # Long streams get the numba kernels from the first batch, short ones never
+            # pay numba's start-up (``backend: auto``, see imupipe.algorithm.dcm).
+            with expected_samples(self._expected_samples()):
+                report.samples = self._pump()
         except KeyboardInterrupt:
             report.interrupted = True
         except BaseException as exc:

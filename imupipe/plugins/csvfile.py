@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import queue
 import tempfile
+import threading
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Literal
@@ -11,6 +14,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field as ParamField
 
+from imupipe.algorithm.dcm import auto_backend
 from imupipe.errors import DataError, SchemaMismatch
 from imupipe.formats.csv_codec import (
     ChunkParser,
@@ -18,6 +22,7 @@ from imupipe.formats.csv_codec import (
     FieldColumns,
     format_rows,
     header_line,
+    iter_blocks,
     iter_line_chunks,
     layout_from_header,
     read_header,
@@ -76,6 +81,7 @@ class CsvSource(Source):
         self._time_scale = 1
         self.rows = 0
         self.skipped_truncated = 0
+        self._hint: int | None = None
 
     def input_paths(self) -> list[Path]:
         return [self.path]
@@ -143,6 +149,42 @@ class CsvSource(Source):
             for c in fc.columns:
                 dtypes[c] = fc.field.dtype
         parser = ChunkParser(str(self.path), width, dtypes, self.params.delimiter, header)
+        compiled = self._compiled()
+        pending: Batch | None = None
+        with self.path.open("rb") as fh:
+            head = fh.readline()
+            if b"\r" in head.removesuffix(b"\r\n"):  # old Mac line ends (CR only)
+                yield from self._batches_by_line(layout, parser, batch_size)
+                return
+            for data, first, lines, unterminated in iter_blocks(fh, 2):
+                if unterminated:
+                    parts = self._last_line(parser, data, first)
+                else:
+                    parts = parser.parse_block(data, first, lines, compiled=compiled)
+                for cols, present, line, table in parts:
+                    n = len(cols[0]) if cols else 0
+                    if not n:
+                        continue
+                    self.rows += n
+                    batch = self._to_batch(layout, cols, present, line, table)
+                    if pending is not None:
+                        need = batch_size - len(pending)
+                        pending = Batch.concat([pending, batch.slice(0, need)])
+                        if len(pending) < batch_size:
+                            continue
+                        yield pending
+                        pending = None
+                        batch = batch.slice(need)
+                    full = len(batch) - len(batch) % batch_size
+                    for start in range(0, full, batch_size):
+                        yield batch.slice(start, start + batch_size)
+                    if full < len(batch):
+                        pending = batch.slice(full) if full else batch
+        if pending is not None:
+            yield pending
+
+    def _batches_by_line(self, layout: CsvLayout, parser: ChunkParser, batch_size: int):
+        """Line by line in text mode, for files whose lines end in a bare CR."""
         with self.path.open(newline="", encoding="utf-8-sig") as fh:
             fh.readline()
             for lines, first, unterminated in iter_line_chunks(fh, batch_size, 2):
@@ -151,7 +193,6 @@ class CsvSource(Source):
                 except DataError:
                     if not unterminated:
                         raise
-                    # A crashed recorder leaves a cut-off last line: keep the complete ones.
                     self.skipped_truncated += 1
                     self.ctx.log.warning(
                         "%s:%d: the last line is incomplete (truncated file?); skipped it",
@@ -165,7 +206,46 @@ class CsvSource(Source):
                 self.rows += len(lines)
                 yield self._to_batch(layout, cols, present, first)
 
-    def _to_batch(self, layout: CsvLayout, cols, present, first_line: int) -> Batch:
+    def _compiled(self) -> bool:
+        """Parse with the numba kernel? Only for a long file: numba's start-up costs more
+        than it saves on a short one (the same rule as the DCM stages' ``backend: auto``)."""
+        return auto_backend(expected=self._samples_hint()) == "numba"
+
+    def _last_line(self, parser: ChunkParser, data: bytes, first: int):
+        """The text after the last newline: a cut-off line if it does not parse."""
+        try:
+            yield from list(parser.parse_block(data + b"\n", first))
+        except DataError:
+            # A crashed recorder leaves a cut-off last line: keep the complete ones.
+            self.skipped_truncated += 1
+            self.ctx.log.warning(
+                "%s:%d: the last line is incomplete (truncated file?); skipped it",
+                self.path,
+                first + data.count(b"\n"),
+            )
+
+    def _samples_hint(self) -> int | None:
+        """Rows estimated from the file size and the first lines' length (no full read)."""
+        if self._hint is None:
+            try:
+                size = self.path.stat().st_size
+                with self.path.open("rb") as fh:
+                    head = fh.readline()
+                    sample = fh.read(1 << 16)
+            except OSError:
+                return None
+            lines = sample.count(b"\n")
+            if not lines:
+                self._hint = 1 if sample.strip() else 0
+            else:
+                per_line = sample.rfind(b"\n") + 1
+                self._hint = max(1, round((size - len(head)) * lines / per_line))
+        return self._hint
+
+    def total_hint(self) -> int | None:
+        return self._samples_hint()
+
+    def _to_batch(self, layout: CsvLayout, cols, present, first_line: int, table=None) -> Batch:
         t = cols[layout.time_column]
         if present is not None and not present[:, layout.time_column].all():
             bad = int(np.flatnonzero(~present[:, layout.time_column])[0])
@@ -178,8 +258,15 @@ class CsvSource(Source):
         masks: dict[str, np.ndarray] = {}
         for fc in layout.fields:
             f = fc.field
+            c0 = fc.columns[0]
             if len(fc.columns) == 1:
-                arr = np.asarray(cols[fc.columns[0]], f.dtype)
+                arr = np.asarray(cols[c0], f.dtype)
+            elif (
+                table is not None
+                and table.dtype == f.dtype
+                and fc.columns == tuple(range(c0, c0 + len(fc.columns)))
+            ):
+                arr = table[:, c0 : c0 + len(fc.columns)]  # a view: no copy
             else:
                 arr = np.stack([cols[c] for c in fc.columns], axis=1).astype(f.dtype, copy=False)
             columns[f.name] = arr.reshape(len(t_ns), *f.shape)
@@ -204,7 +291,15 @@ class CsvSinkParams(Params):
 
 
 class AtomicFile:
-    """Write to a temporary file beside ``path``; rename it into place on commit."""
+    """Write to a temporary file beside ``path``; rename it into place on commit.
+
+    :meth:`write` hands the bytes to a writer thread (the system call releases the GIL,
+    so writing overlaps the next batch's work); at most a few chunks wait in its queue,
+    so memory stays bounded. An error of the thread is raised by the next
+    :meth:`write` or by :meth:`commit`. ``handle`` may be written to directly instead,
+    but not both: the first :meth:`write` owns the file from then on."""
+
+    QUEUE_CHUNKS = 4
 
     def __init__(self, path: Path):
         self.path = path
@@ -212,15 +307,58 @@ class AtomicFile:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
         self.tmp = Path(tmp)
         self.handle = os.fdopen(fd, "wb", buffering=1 << 20)
+        self._queue: queue.Queue | None = None
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    def write(self, data: bytes) -> None:
+        if self._error is not None:
+            raise self._error
+        if self._thread is None:
+            self._queue = queue.Queue(self.QUEUE_CHUNKS)
+            self._thread = threading.Thread(
+                target=self._drain, name=f"write {self.path.name}", daemon=True
+            )
+            self._thread.start()
+        assert self._queue is not None
+        self._queue.put(data)
+
+    def _drain(self) -> None:
+        assert self._queue is not None
+        while (data := self._queue.get()) is not None:
+            if self._error is None:
+                try:
+                    self.handle.write(data)
+                except BaseException as exc:  # reported by the next write() or commit()
+                    self._error = exc
+
+    def _stop(self) -> None:
+        if self._thread is not None:
+            assert self._queue is not None
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
 
     def commit(self) -> None:
-        self.handle.flush()
-        os.fsync(self.handle.fileno())
+        try:
+            self._stop()
+            if self._error is not None:
+                raise self._error
+            self.handle.flush()
+            os.fsync(self.handle.fileno())
+        except BaseException:
+            self.discard()
+            raise
         self.handle.close()
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(self.tmp, 0o666 & ~umask)  # mkstemp makes it private (0600)
         os.replace(self.tmp, self.path)
 
     def discard(self) -> None:
-        self.handle.close()
+        self._stop()
+        with contextlib.suppress(OSError):
+            self.handle.close()
         self.tmp.unlink(missing_ok=True)
 
 
@@ -253,12 +391,13 @@ class CsvSink(Sink):
 
     def open(self) -> None:
         self._out = AtomicFile(self.path)
-        self._out.handle.write(header_line(self.schema_out).encode())
+        self._out.write(header_line(self.schema_out).encode())
 
     def write(self, batch: Batch, input_id: str) -> None:
         assert self._out is not None
-        self._out.handle.write(format_rows(batch, self.schema_out))
         self.rows += len(batch)
+        compiled = auto_backend(seen=self.rows) == "numba"
+        self._out.write(format_rows(batch, self.schema_out, compiled=compiled))
 
     def close(self) -> None:
         if self._out is not None:

@@ -1,0 +1,625 @@
+"""imupipe performance benchmark (issue #6): throughput and peak memory, with baselines.
+
+    python bench/run.py [--sizes 1000000,10000000] [--quick] [--out bench/out]
+
+Generates its own inputs (a synthetic raw ArduIMU+ V3 recording in LSB counts, like
+examples/data/synth-a.raw.csv, scaled up; cached in --out, which git ignores), then
+measures, each in a fresh subprocess of its own (so that peak RSS values do not mix):
+
+* the thesis graph (examples/thesis_to_csv.yaml) CSV -> CSV and MCAP -> MCAP through
+  imupipe's own machinery (load_graph, build_graph, run_graph), per size;
+* the propagation kernel alone, numba and the pure-Python fallback;
+* baselines: the same algorithm written per sample in pure Python
+  (bench/baseline_pure_python.py, on a subset), imufusion's per-sample ``Ahrs.update``
+  loop and ahrs's Madgwick ``updateMARG`` loop (a subset, the rate extrapolated);
+* start-up: a short graph end to end, and numba's compile time with an empty cache.
+
+It prints a table with samples/s (from wall time), imupipe's figures as ratios against
+the baselines, the wall and CPU seconds and the peak RSS of every run. Every figure of
+a run comes from the same machine at the same time: on a shared machine compare the
+ratios, not the absolute rates. Method and caveats: bench/README.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import orjson
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+
+# ----------------------------------------------------------------- synthetic input
+
+HEADER = (
+    "t_ns,accel_x [lsb],accel_y [lsb],accel_z [lsb],gyro_x [lsb],gyro_y [lsb],gyro_z [lsb],"
+    "mag_x [lsb],mag_y [lsb],mag_z [lsb],mag_ref_x [lsb],mag_ref_y [lsb],mag_ref_z [lsb],"
+    "temp [lsb]\n"
+)
+RATE_HZ = 50.0
+_ACC_LSB = np.array([4090.0, 4072.0, 4171.0])
+_ACC_OFF = np.array([118.0, -15.0, -538.0])
+_GYRO_LSB = 131.0
+_MAG_REF = np.array([1252.0, 1149.0, 1184.0])
+_MAG_GAIN = np.array([1278.05, 1193.3, 1302.9377777777775])
+_BLOCK = 250_000
+
+
+def synth_block(start: int, n: int, seed: int = 1) -> np.ndarray:
+    """Rows ``start .. start+n`` of the synthetic recording, ``(n, 14)`` int64 counts.
+
+    The board turns slowly in yaw and sways in roll and pitch; the counts follow the
+    arduimu_v3 preset's scales and offsets plus sensor noise, at 50 Hz with ±1 ms of
+    clock jitter. Deterministic for (seed, start), so any size is a prefix of a longer
+    one."""
+    rng = np.random.default_rng([seed, start])
+    t = np.arange(start, start + n, dtype=np.float64) / RATE_HZ
+    w1, w2, w3, w4 = (2 * math.pi / p for p in (23.0, 3.7, 31.0, 97.0))
+    roll = 0.35 * np.sin(w1 * t) + 0.1 * np.sin(w2 * t)
+    pitch = 0.25 * np.sin(w3 * t + 1.0)
+    yaw = 0.8 * np.sin(w4 * t) + 2 * math.pi * t / 300.0
+    droll = 0.35 * w1 * np.cos(w1 * t) + 0.1 * w2 * np.cos(w2 * t)
+    dpitch = 0.25 * w3 * np.cos(w3 * t + 1.0)
+    dyaw = 0.8 * w4 * np.cos(w4 * t) + 2 * math.pi / 300.0
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    p = droll - dyaw * sp  # body rates (ZYX Euler kinematics)
+    q = dpitch * cr + dyaw * cp * sr
+    r = -dpitch * sr + dyaw * cp * cr
+    gyro = np.degrees(np.stack([p, q, r], axis=1))
+    up = np.stack([-sp, cp * sr, cp * cr], axis=1)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    wx, wy, wz = 0.27 * cy, -0.27 * sy, -0.15  # the Earth field: north and vertical
+    bx = cp * wx + sp * wz
+    by = sr * sp * wx + cr * wy - sr * cp * wz
+    bz = cr * sp * wx - sr * wy + cr * cp * wz
+    mag = np.stack([bx, by, bz], axis=1) * 1000.0
+    out = np.empty((n, 14), np.int64)
+    out[:, 0] = np.rint(t * 1e9 + 20_000_000 + rng.uniform(-1e6, 1e6, n))
+    out[:, 1:4] = np.rint(up * _ACC_LSB + _ACC_OFF + rng.normal(0, 12, (n, 3)))
+    out[:, 4:7] = np.rint(gyro * _GYRO_LSB + np.array([-20, 15, 37]) + rng.normal(0, 4, (n, 3)))
+    out[:, 7:10] = np.rint(mag * np.array([-1, -1, 1]) + rng.normal(0, 2, (n, 3)))
+    out[:, 10:13] = np.rint(_MAG_REF + rng.normal(0, 2, (n, 3)))
+    out[:, 13] = np.rint(-1890 + 10 * np.sin(2 * math.pi * t / 600.0) + rng.normal(0, 3, n))
+    return out
+
+
+def write_raw_csv(path: Path, n: int, seed: int = 1) -> Path:
+    """Write ``n`` samples (kept if ``path`` already holds exactly those)."""
+    stamp = path.with_name(path.name + ".ok")
+    key = f"{n} {seed} v1"
+    if path.exists() and stamp.exists() and stamp.read_text() == key:
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part")
+    with tmp.open("wb") as fh:
+        fh.write(HEADER.encode())
+        for start in range(0, n, _BLOCK):
+            rows = synth_block(start, min(_BLOCK, n - start), seed)
+            text = orjson.dumps(rows, option=orjson.OPT_SERIALIZE_NUMPY)
+            fh.write(text[2:-2].replace(b"],[", b"\n") + b"\n")
+    tmp.replace(path)
+    stamp.write_text(key)
+    return path
+
+
+def physical(n: int, seed: int = 1) -> dict[str, np.ndarray]:
+    """The first ``n`` samples calibrated as the thesis graph does (no declination):
+    t_ns, gyro [deg/s], accel [g], mag [au]; for the kernel and the peer filters."""
+    raw = np.concatenate([synth_block(s, min(_BLOCK, n - s), seed) for s in range(0, n, _BLOCK)])
+    gyro = raw[:, 4:7] / _GYRO_LSB
+    return {
+        "t_ns": raw[:, 0].copy(),
+        "gyro": gyro - gyro[:200].mean(axis=0),
+        "accel": raw[:, 1:4] / _ACC_LSB - _ACC_OFF / _ACC_LSB,
+        "mag": _MAG_GAIN * raw[:, 7:10] / raw[:, 10:13] * np.array([-1.0, -1.0, 1.0]),
+    }
+
+
+# ----------------------------------------------------------------- graphs
+
+STAGES = """
+stages:
+  scale: {plugin: scale, inputs: [imu], preset: arduimu_v3}
+  offset: {plugin: offset, inputs: [scale], preset: arduimu_v3}
+  axis_sign: {plugin: axis_sign, inputs: [offset], preset: arduimu_v3}
+  declination: {plugin: declination, inputs: [axis_sign], preset: arduimu_v3, apply_to: mag}
+  dcm_init: {plugin: dcm_init, inputs: [declination]}
+  propagate: {plugin: propagate, inputs: [dcm_init]}
+  angles: {plugin: angles, inputs: [propagate]}
+"""
+
+
+def thesis_graph(folder: Path, fmt: str, src: Path, dst: Path) -> Path:
+    """examples/thesis_to_csv.yaml with ``fmt`` (csv or mcap) source and sink."""
+    g = folder / f"thesis-{fmt}-{src.stem}.yaml"
+    g.write_text(
+        f"imupipe: 1\nsources:\n  imu: {{plugin: {fmt}, path: '{src}'}}\n{STAGES}"
+        f"sinks:\n  out: {{plugin: {fmt}, inputs: [angles], path: '{dst}', "
+        "fields: [dcm, angles, angles2]}\n"
+    )
+    return g
+
+
+def convert_graph(folder: Path, src: Path, dst: Path) -> Path:
+    g = folder / f"convert-{src.stem}.yaml"
+    g.write_text(
+        f"imupipe: 1\nsources:\n  imu: {{plugin: csv, path: '{src}'}}\n"
+        f"sinks:\n  out: {{plugin: mcap, inputs: [imu], path: '{dst}'}}\n"
+    )
+    return g
+
+
+def have_mcap_plugins() -> bool:
+    from imupipe.registry import load_registry
+
+    reg = load_registry()
+    return reg.get("source", "mcap") is not None and reg.get("sink", "mcap") is not None
+
+
+# ----------------------------------------------------------------- workers
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident set size (VmHWM), in MB."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def w_graph(graph: str, batch_size: int = 4096) -> dict:
+    from imupipe.pipeline.build import build_graph
+    from imupipe.pipeline.executor import run_graph
+    from imupipe.pipeline.graph import load_graph
+
+    t0 = time.perf_counter()
+    report = run_graph(build_graph(load_graph(graph)), batch_size=batch_size)
+    return {"samples": report.samples, "seconds": time.perf_counter() - t0}
+
+
+def w_kernel(n: int, backend: str) -> dict:
+    from imupipe.algorithm.dcm import InitAccumulator, ThesisState, propagate_thesis
+
+    d = physical(n)
+    seed = InitAccumulator(20).update(d["t_ns"], d["accel"], d["mag"])
+    args = (d["t_ns"], d["gyro"], d["accel"], d["mag"])
+
+    def go(k: int) -> float:
+        t0 = time.perf_counter()
+        propagate_thesis(
+            ThesisState(), *(a[:k] for a in args), gyro_unit="deg/s", seed=seed[:k],
+            backend=backend,
+        )  # fmt: skip
+        return time.perf_counter() - t0
+
+    go(1000)  # load (or compile) the kernel: not part of its rate
+    best = min(go(n) for _ in range(3 if backend == "numba" else 1))
+    return {"samples": n, "seconds": best}
+
+
+def w_baseline(csv: str, n: int, out: str) -> dict:
+    sys.path.insert(0, str(HERE))
+    import baseline_pure_python
+
+    t0 = time.perf_counter()
+    done = baseline_pure_python.run(csv, out, limit=n)
+    return {"samples": done, "seconds": time.perf_counter() - t0}
+
+
+def w_imufusion(n: int) -> dict:
+    import imufusion
+
+    d = physical(n)
+    gyro, accel, mag = d["gyro"], d["accel"], d["mag"]
+    ahrs = imufusion.Ahrs()
+    ahrs.set_sample_period(1 / RATE_HZ)
+    t0 = time.perf_counter()
+    for i in range(n):
+        ahrs.update(gyro[i], accel[i], mag[i])
+    return {"samples": n, "seconds": time.perf_counter() - t0}
+
+
+def w_madgwick(n: int) -> dict:
+    from ahrs.filters import Madgwick
+
+    d = physical(n)
+    gyro = np.radians(d["gyro"])
+    accel = d["accel"] * 9.80665
+    mag = d["mag"]
+    f = Madgwick(frequency=RATE_HZ)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    t0 = time.perf_counter()
+    for i in range(n):
+        q = f.updateMARG(q, gyr=gyro[i], acc=accel[i], mag=mag[i])
+    return {"samples": n, "seconds": time.perf_counter() - t0}
+
+
+def w_jit_cold() -> dict:
+    """First call of every numba kernel imupipe uses, with the empty cache the parent
+    points NUMBA_CACHE_DIR at: what a fresh install's first long run pays once."""
+    t0 = time.perf_counter()
+    import numba  # noqa: F401
+
+    t1 = time.perf_counter()
+    from imupipe.algorithm import angles, dcm
+    from imupipe.formats import csv_codec
+
+    d = physical(2000)
+    seed = dcm.InitAccumulator(20).update(d["t_ns"], d["accel"], d["mag"])
+    out, _ = dcm.propagate_thesis(
+        dcm.ThesisState(), d["t_ns"], d["gyro"], d["accel"], d["mag"], gyro_unit="deg/s",
+        seed=seed, backend="numba",
+    )  # fmt: skip
+    angles.formula1(out[20:], backend="numba")
+    buf = np.frombuffer(b"1,2\n3,4\n", np.uint8)
+    dcm.jit_kernel(csv_codec._parse_int_rows)(buf, 2, 44, np.empty((2, 2), np.int64))
+    text = np.frombuffer(b"[[1],[2]][[0.5],[1.5]]", np.uint8)
+    starts = np.array([0, 9], np.int64)
+    closes = np.array([[3, 6], [13, 19]], np.int64)
+    dcm.jit_kernel(csv_codec._merge_json_rows)(text, starts, closes, 2, np.empty(30, np.uint8))
+    t2 = time.perf_counter()
+    return {"samples": 0, "seconds": t2 - t0, "import_s": t1 - t0, "compile_s": t2 - t1}
+
+
+WORKERS = {
+    "graph": w_graph,
+    "kernel": w_kernel,
+    "baseline": w_baseline,
+    "imufusion": w_imufusion,
+    "madgwick": w_madgwick,
+    "jit_cold": w_jit_cold,
+}
+
+
+def worker_main(name: str, args_json: str) -> None:
+    c0 = time.process_time()
+    result = WORKERS[name](**json.loads(args_json))
+    result["cpu_s"] = time.process_time() - c0
+    result["rss_mb"] = peak_rss_mb()
+    print(json.dumps(result))
+
+
+# ----------------------------------------------------------------- driver
+
+
+class Bench:
+    def __init__(self, out: Path, verbose: bool):
+        self.out = out
+        self.verbose = verbose
+        self.env = dict(os.environ)
+        # OpenBLAS core-type overrides (set on some machines of this workplace) slow a
+        # current numpy; workers run without them (see bench/README.md).
+        self.openblas = {k: self.env.pop(k) for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
+                         if k in self.env}  # fmt: skip
+
+    def best(self, name: str, repeat: int, env: dict | None = None, **kwargs) -> dict | None:
+        """The fastest of ``repeat`` runs (the others were slowed by someone else)."""
+        runs = [r for _ in range(repeat) if (r := self.run(name, env, **kwargs))]
+        return min(runs, key=lambda r: r["seconds"]) if runs else None
+
+    def run(self, name: str, env: dict | None = None, **kwargs) -> dict | None:
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", name, json.dumps(kwargs)]
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            cmd, capture_output=True, text=True, env={**self.env, **(env or {})}, cwd=REPO
+        )
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            tail = "\n".join(proc.stderr.strip().splitlines()[-5:])
+            print(f"  ! {name} {kwargs} failed:\n{tail}", file=sys.stderr)
+            return None
+        result = json.loads(proc.stdout.strip().splitlines()[-1])
+        result["process_s"] = wall
+        if self.verbose:
+            print(f"  . {name} {kwargs}: {result}", file=sys.stderr)
+        return result
+
+    def process_time(self, cmd: list[str], env: dict | None = None, repeat: int = 3) -> float:
+        """Best wall time of a whole command (start-up included)."""
+        best = math.inf
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            subprocess.run(cmd, check=True, capture_output=True, cwd=REPO,
+                           env={**self.env, **(env or {})})  # fmt: skip
+            best = min(best, time.perf_counter() - t0)
+        return best
+
+
+def fastest(runs: list[dict | None]) -> dict | None:
+    ok = [r for r in runs if r]
+    return min(ok, key=lambda r: r["seconds"]) if ok else None
+
+
+def cpu_steal() -> tuple[int, int]:
+    """(steal, total) jiffies so far (/proc/stat): time the hypervisor gave others."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n")[0].split()[1:]]
+    except (OSError, ValueError):
+        return 0, 0
+    return (fields[7] if len(fields) > 7 else 0), sum(fields[:8])
+
+
+def rate(r: dict | None) -> float | None:
+    if not r or not r.get("seconds"):
+        return None
+    return r["samples"] / r["seconds"]
+
+
+def fmt_rate(x: float | None) -> str:
+    if x is None:
+        return "n/a"
+    return f"{x / 1e6:.2f} M" if x >= 1e6 else f"{x / 1e3:.0f} k"
+
+
+def fmt_ratio(a: float | None, b: float | None) -> str:
+    if a is None or b is None or b == 0:
+        return "n/a"
+    return f"{a / b:.1f}x"
+
+
+def machine() -> dict:
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import numba
+
+    return {
+        "nproc": os.cpu_count(),
+        "cpu": cpu,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "numba": numba.__version__,
+        "load": " ".join(f"{v:.1f}" for v in os.getloadavg()),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="imupipe performance benchmark (bench/README.md)")
+    ap.add_argument("--sizes", default=None, help="comma-separated sample counts")
+    ap.add_argument("--quick", action="store_true", help="small sizes and subsets (~1 min)")
+    ap.add_argument("--out", type=Path, default=HERE / "out", help="inputs and outputs")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument(
+        "--compare-to",
+        type=Path,
+        default=None,
+        help="another imupipe source tree (e.g. `git archive` of an older commit): its "
+        "CSV -> CSV rows are measured too, in the same run (before/after)",
+    )
+    ap.add_argument("--verbose", "-v", action="store_true")
+    ap.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        worker_main(*args.worker)
+        return 0
+
+    if args.sizes:
+        sizes = [int(s.replace("_", "")) for s in args.sizes.split(",")]
+    else:
+        sizes = [200_000] if args.quick else [1_000_000, 10_000_000]
+    sub_base = 20_000 if args.quick else 100_000
+    sub_madgwick = 5_000 if args.quick else 20_000
+    n_kernel = 1_000_000
+    sub_py_kernel = 50_000 if args.quick else 200_000
+    n_fusion = 200_000 if args.quick else 1_000_000
+    out = args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    b = Bench(out, args.verbose)
+    info = machine()
+    print(
+        f"machine: {info['nproc']} cores, {info['cpu']}; Python {info['python']}, "
+        f"numpy {info['numpy']}, numba {info['numba']}; load average at start {info['load']}"
+    )
+    if b.openblas:
+        print(f"(workers run without {', '.join(b.openblas)}; see bench/README.md)")
+    mcap = have_mcap_plugins()
+    steal0 = cpu_steal()
+    results: dict[str, dict | None] = {}
+    notes: list[str] = []
+
+    print("generating inputs ...", file=sys.stderr)
+    biggest = max([*sizes, sub_base])
+    raw = {n: write_raw_csv(out / f"raw-{n}.csv", n) for n in sorted({*sizes, biggest})}
+    src_base = raw[biggest]
+
+    # Warm numba's cache (a fresh checkout compiles once here, outside every timing).
+    warm = out / "raw-60000.csv"
+    write_raw_csv(warm, 60_000)
+    b.run("graph", graph=str(thesis_graph(out, "csv", warm, out / "warm.out.csv")))
+    if args.compare_to:
+        b.run("graph", env={"PYTHONPATH": str(args.compare_to.resolve())},
+              graph=str(thesis_graph(out, "csv", warm, out / "warm.out.csv")))  # fmt: skip
+
+    # -- baselines
+    print("baselines ...", file=sys.stderr)
+    results["baseline"] = b.run("baseline", csv=str(src_base), n=sub_base,
+                                out=str(out / "baseline.out.csv"))  # fmt: skip
+    results["imufusion"] = b.best("imufusion", 2, n=n_fusion)
+    results["madgwick"] = b.best("madgwick", 2, n=sub_madgwick)
+
+    # -- correctness of the baseline: same bytes as imupipe on a small input
+    small = write_raw_csv(out / "raw-3000.csv", 3000)
+    b.run("graph", graph=str(thesis_graph(out, "csv", small, out / "check.imupipe.csv")))
+    b.run("baseline", csv=str(small), n=3000, out=str(out / "check.baseline.csv"))
+    same = (out / "check.imupipe.csv").read_bytes() == (out / "check.baseline.csv").read_bytes()
+    notes.append(
+        "baseline check (3,000 samples): "
+        + ("byte-identical to imupipe's CSV" if same else "DIFFERS from imupipe's CSV")
+    )
+
+    # -- kernels
+    print("kernels ...", file=sys.stderr)
+    results["kernel_numba"] = b.run("kernel", n=n_kernel, backend="numba")
+    results["kernel_python"] = b.run("kernel", n=sub_py_kernel, backend="python")
+
+    # -- graphs
+    for n in sizes:
+        print(f"graphs, {n:,} samples ...", file=sys.stderr)
+        dst = out / f"orientation-{n}.csv"
+        graph = str(thesis_graph(out, "csv", raw[n], dst))
+        repeat = 3 if n <= 1_000_000 else 1
+        runs: dict[str, list[dict]] = {"csv": [], "old": [], "base": []}
+        for _ in range(repeat):
+            # interleaved with the baseline, so that both see the same machine
+            runs["csv"].append(b.run("graph", graph=graph))
+            if args.compare_to:
+                old = {"PYTHONPATH": str(args.compare_to.resolve())}
+                runs["old"].append(b.run("graph", env=old, graph=graph))
+            if n == min(sizes):
+                runs["base"].append(b.run("baseline", csv=str(src_base), n=sub_base,
+                                          out=str(out / "baseline.out.csv")))  # fmt: skip
+        results[f"csv_{n}"] = fastest(runs["csv"])
+        if args.compare_to:
+            results[f"old_csv_{n}"] = fastest(runs["old"])
+        results["baseline"] = fastest([results["baseline"], *runs["base"]])
+        dst.unlink(missing_ok=True)
+        if mcap:
+            src = out / f"raw-{n}.mcap"
+            stamp = src.with_name(src.name + ".ok")
+            if not (src.exists() and stamp.exists() and stamp.read_text() == str(n)):
+                results[f"conv_{n}"] = b.run("graph", graph=str(convert_graph(out, raw[n], src)))
+                stamp.write_text(str(n))
+            dst = out / f"orientation-{n}.mcap"
+            results[f"mcap_{n}"] = b.run("graph", graph=str(thesis_graph(out, "mcap", src, dst)))
+            dst.unlink(missing_ok=True)
+
+    # -- start-up
+    print("start-up ...", file=sys.stderr)
+    imupipe = [sys.executable, "-m", "imupipe", "run", "-q", "examples/thesis.yaml"]
+    t_auto = b.process_time(imupipe)
+    t_numba = b.process_time([*imupipe, "--set", "stages.propagate.backend=numba"])
+    t_python = b.process_time(imupipe, env={"IMUPIPE_NO_NUMBA": "1"})
+    cold_dir = Path(tempfile.mkdtemp(prefix="imupipe-numba-cold-"))
+    try:
+        results["jit_cold"] = b.run("jit_cold", env={"NUMBA_CACHE_DIR": str(cold_dir)})
+    finally:
+        shutil.rmtree(cold_dir, ignore_errors=True)
+
+    # -- report
+    base = rate(results["baseline"])
+    fusion = rate(results["imufusion"])
+    madg = rate(results["madgwick"])
+    kn = rate(results["kernel_numba"])
+    rows = [("run", "samples", "samples/s", "ratio", "wall s", "CPU s", "peak RSS")]
+
+    def add(label: str, r: dict | None, ratio: str, samples: int | None = None) -> None:
+        n = samples if samples is not None else (r or {}).get("samples")
+        rss = f"{r['rss_mb']:.0f} MB" if r else "n/a"
+        wall = f"{r['seconds']:.2f}" if r else ""
+        cpu = f"{r['cpu_s']:.2f}" if r else ""
+        rows.append((label, f"{n:,}" if n else "", fmt_rate(rate(r)), ratio, wall, cpu, rss))
+
+    for n in sizes:
+        r = results.get(f"csv_{n}")
+        add("thesis graph CSV -> CSV", r, f"{fmt_ratio(rate(r), base)} per-sample Python")
+    for n in sizes:
+        if f"old_csv_{n}" in results:
+            r = results[f"old_csv_{n}"]
+            add(
+                f"  same, {args.compare_to.name}",
+                r,
+                f"{fmt_ratio(rate(r), base)} per-sample Python",
+            )
+    for n in sizes:
+        r = results.get(f"mcap_{n}")
+        if mcap:
+            add("thesis graph MCAP -> MCAP", r, f"{fmt_ratio(rate(r), base)} per-sample Python")
+        else:
+            rows.append(("thesis graph MCAP -> MCAP", f"{n:,}", "n/a (no mcap plugin)", *[""] * 4))
+    for n in sizes:
+        if f"conv_{n}" in results:
+            add("(input prep: raw CSV -> MCAP)", results[f"conv_{n}"], "")
+    add("propagation kernel, numba", results["kernel_numba"],
+        f"{fmt_ratio(kn, fusion)} imufusion, {fmt_ratio(kn, madg)} Madgwick")  # fmt: skip
+    add("propagation kernel, Python fallback", results["kernel_python"],
+        f"{fmt_ratio(rate(results['kernel_python']), base)} per-sample Python")  # fmt: skip
+    add("baseline: per-sample pure Python CSV -> CSV", results["baseline"], "1.0x")
+    add("baseline: imufusion Ahrs.update loop", results["imufusion"], "")
+    add("baseline: ahrs Madgwick updateMARG loop", results["madgwick"], "")
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    print()
+    for k, row in enumerate(rows):
+        print("  ".join(c.ljust(w) if i in (0, 3) else c.rjust(w)
+                        for i, (c, w) in enumerate(zip(row, widths, strict=True))))  # fmt: skip
+        if k == 0:
+            print("  ".join("-" * w for w in widths))
+    print()
+    print(
+        f"short graph end to end (examples/thesis.yaml, 3,000 samples, whole process): "
+        f"{t_auto:.2f} s with backend auto (no numba start-up), {t_numba:.2f} s with numba "
+        f"forced, {t_python:.2f} s with IMUPIPE_NO_NUMBA=1"
+    )
+    jc = results.get("jit_cold")
+    if jc:
+        notes.append(
+            f"numba with an empty cache: import {jc['import_s']:.2f} s + compiling every "
+            f"kernel {jc['compile_s']:.2f} s, once per install (then cached)"
+        )
+    notes.append(
+        f"per-sample Python baseline: best of 4 runs on the first {sub_base:,} samples, "
+        f"interleaved with the {min(sizes):,}-sample graph runs (best of 3); Madgwick on "
+        f"{sub_madgwick:,} (rate extrapolated: "
+        + (f"{1e6 / madg:.0f} s per million samples)" if madg else "n/a)")
+    )
+    if results["kernel_python"]:
+        notes.append(f"Python-fallback kernel measured on {sub_py_kernel:,} samples")
+    # flatness
+    if len(sizes) > 1:
+        lo, hi = min(sizes), max(sizes)
+        for fmt in ("csv", "mcap"):
+            a, z = results.get(f"{fmt}_{lo}"), results.get(f"{fmt}_{hi}")
+            if a and z:
+                notes.append(
+                    f"{fmt.upper()} {lo:,} -> {hi:,} samples: rate x{rate(z) / rate(a):.2f}, "
+                    f"peak RSS {a['rss_mb']:.0f} -> {z['rss_mb']:.0f} MB"
+                )
+    steal1 = cpu_steal()
+    if steal1[1] > steal0[1]:
+        share = (steal1[0] - steal0[0]) / (steal1[1] - steal0[1])
+        notes.append(f"CPU time stolen by the hypervisor during the run: {share:.0%}")
+    notes.append(f"load average at the end: {machine()['load']}")
+    for line in notes:
+        print(f"note: {line}")
+    # goals (issue #6)
+    goals = []
+    if kn:
+        goals.append(("kernel >= 5M samples/s", kn >= 5e6))
+        if fusion:
+            goals.append(("kernel >= 5x imufusion's loop", kn >= 5 * fusion))
+    r1 = results.get(f"csv_{min(sizes)}")
+    if r1 and base:
+        goals.append(
+            (f"CSV -> CSV at {min(sizes):,} >= 10x per-sample Python", rate(r1) >= 10 * base)
+        )
+    for key in [k for k in results if k.startswith(("csv_", "mcap_"))]:
+        if results[key]:
+            goals.append((f"{key} peak RSS <= 300 MB", results[key]["rss_mb"] <= 300))
+    print("goals: " + "; ".join(f"{g}: {'yes' if ok else 'NO'}" for g, ok in goals))
+    if args.json:
+        args.json.write_text(json.dumps({"machine": info, "results": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
