@@ -61,6 +61,8 @@ def detect_format(path: Path) -> str:
         return "bag"
     if head.startswith(b"SQLite format 3\x00"):
         return "ros2"
+    if path.name.lower().endswith(".csv.gz"):
+        return "csv"
     if path.suffix.lower() in _SUFFIX:
         return _SUFFIX[path.suffix.lower()]
     text = head.lstrip(b"\xef\xbb\xbf")

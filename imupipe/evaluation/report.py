@@ -76,6 +76,7 @@ def write_json(path: Path, results: dict[str, dict]) -> None:
         return None if isinstance(v, float) and math.isnan(v) else v
 
     data = {name: {k: clean(v) for k, v in r.items()} for name, r in results.items()}
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.part")
     tmp.write_text(json.dumps(data, indent=2) + "\n")
     tmp.replace(path)

@@ -14,6 +14,7 @@ also locates bad rows. Both ways give the same bytes and arrays.
 from __future__ import annotations
 
 import csv
+import gzip
 import io
 import re
 from collections.abc import Iterator, Sequence
@@ -478,9 +479,21 @@ def _slow_row(batch: Batch, schema: Schema, i: int) -> str:
     return ",".join(cells)
 
 
+def open_bytes(path: Path):
+    """The file for binary reading; ``.gz`` files are decompressed on the fly."""
+    return gzip.open(path, "rb") if path.suffix == ".gz" else path.open("rb")
+
+
+def open_text(path: Path):
+    """The file as UTF-8 text (a BOM is dropped, newlines kept); ``.gz`` decompressed."""
+    if path.suffix == ".gz":
+        return gzip.open(path, "rt", newline="", encoding="utf-8-sig")
+    return path.open(newline="", encoding="utf-8-sig")
+
+
 def read_header(path: Path, delimiter: str = ",") -> tuple[list[str], list[list[str]]]:
     """The header row and up to 200 following rows (for dtype sniffing)."""
-    with path.open(newline="", encoding="utf-8-sig") as fh:
+    with open_text(path) as fh:
         reader = csv.reader(fh, delimiter=delimiter)
         try:
             header = next(reader)

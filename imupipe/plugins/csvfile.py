@@ -25,6 +25,8 @@ from imupipe.formats.csv_codec import (
     iter_blocks,
     iter_line_chunks,
     layout_from_header,
+    open_bytes,
+    open_text,
     read_header,
     sniff_dtypes,
 )
@@ -48,7 +50,9 @@ class TimeColumn(Params):
 
 
 class CsvSourceParams(Params):
-    path: FilePath = ParamField(description="the CSV file (relative to the graph's folder)")
+    path: FilePath = ParamField(
+        description="the CSV file (relative to the graph's folder); .csv.gz is read too"
+    )
     columns: dict[str, ColumnMap] | None = ParamField(
         None,
         description="column map for a foreign CSV: field name -> {columns: [...], unit: ...}; "
@@ -151,7 +155,7 @@ class CsvSource(Source):
         parser = ChunkParser(str(self.path), width, dtypes, self.params.delimiter, header)
         compiled = self._compiled()
         pending: Batch | None = None
-        with self.path.open("rb") as fh:
+        with open_bytes(self.path) as fh:
             head = fh.readline()
             if b"\r" in head.removesuffix(b"\r\n"):  # old Mac line ends (CR only)
                 yield from self._batches_by_line(layout, parser, batch_size)
@@ -185,7 +189,7 @@ class CsvSource(Source):
 
     def _batches_by_line(self, layout: CsvLayout, parser: ChunkParser, batch_size: int):
         """Line by line in text mode, for files whose lines end in a bare CR."""
-        with self.path.open(newline="", encoding="utf-8-sig") as fh:
+        with open_text(self.path) as fh:
             fh.readline()
             for lines, first, unterminated in iter_line_chunks(fh, batch_size, 2):
                 try:
@@ -226,6 +230,8 @@ class CsvSource(Source):
 
     def _samples_hint(self) -> int | None:
         """Rows estimated from the file size and the first lines' length (no full read)."""
+        if self.path.suffix == ".gz":
+            return None  # compressed: the size says little about the row count
         if self._hint is None:
             try:
                 size = self.path.stat().st_size

@@ -227,7 +227,7 @@ def page_results(tmp_path_factory, env) -> dict[Path, tuple[list[str], int]]:
 
 @pytest.mark.parametrize("page", PAGES, ids=[str(p.relative_to(REPO)) for p in PAGES])
 def test_page_examples_run(page: Path, page_results):
-    failures, ran = page_results[page]
+    failures, _ = page_results[page]
     if failures:
         pytest.fail(
             "documentation examples fail (fix the page, or mark the block with "

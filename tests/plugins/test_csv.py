@@ -251,3 +251,12 @@ def test_relative_paths_resolve_against_the_graph_folder(tmp_path, monkeypatch):
 
 def test_data_error_type():
     assert issubclass(DataError, Exception)
+
+
+def test_gzip_compressed_csv_reads_like_the_plain_file(tmp_path):
+    import gzip
+
+    plain = (DATA / "vectors" / "synth-a.raw.csv").read_bytes()
+    (tmp_path / "raw.csv.gz").write_bytes(gzip.compress(plain))
+    out = passthrough(tmp_path, "raw.csv.gz", "back.csv", batch_size=500)
+    assert out.read_bytes() == plain

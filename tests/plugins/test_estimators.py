@@ -117,3 +117,10 @@ def test_evaluate_sink_needs_a_valid_truth_input(broad):
     with pytest.raises(GraphError) as info:
         build_yaml(text, broad)
     assert "truth input 'imu' has no field 'quat_enu'" in str(info.value)
+
+
+def test_the_comparison_example_validates(cli):
+    from tests.conftest import REPO
+
+    r = cli("validate", str(REPO / "examples" / "compare_estimators.yaml"))
+    assert r.returncode == 0, r.stderr
