@@ -252,7 +252,9 @@ def convert(
         except GraphError as exc:
             raise ConfigError("; ".join(d.message for d in exc.diagnostics)) from None
         total = None if start or end else built.sources()["input"].total_hint()
-        report = run_graph(built, batch_size=batch_size, progress=Progress(total))
+        report = run_graph(
+            built, batch_size=batch_size, progress=Progress(total), discard_on_error=True
+        )
         if not quiet:
             rate = report.samples / report.seconds if report.seconds > 0 else 0.0
             written = report.node_stats.get("output", {}).get("rows", report.samples)

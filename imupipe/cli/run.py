@@ -62,15 +62,25 @@ def run(
     def go() -> None:
         built = load_and_build(graph, set_)
         total = sum((s.total_hint() or 0) for s in built.sources().values()) or None
-        report = run_graph(built, batch_size=batch_size, progress=Progress(total))
+        try:
+            report = run_graph(built, batch_size=batch_size, progress=Progress(total))
+        except BaseException as exc:
+            # the counters (frames ok/bad, skipped samples, ...) matter most after a failure
+            if not quiet and getattr(exc, "report", None) is not None:
+                _summary(exc.report)
+            raise
         if not quiet:
-            rate = report.samples / report.seconds if report.seconds > 0 else 0.0
-            err(f"imupipe: {report.samples:,} samples in {report.seconds:.2f} s ({rate:,.0f}/s)")
-            for node_id, stats in report.node_stats.items():
-                text = ", ".join(f"{k}={v}" for k, v in stats.items())
-                err(f"  {node_id}: {text}")
+            _summary(report)
 
     guarded(go)
+
+
+def _summary(report) -> None:
+    rate = report.samples / report.seconds if report.seconds > 0 else 0.0
+    err(f"imupipe: {report.samples:,} samples in {report.seconds:.2f} s ({rate:,.0f}/s)")
+    for node_id, stats in report.node_stats.items():
+        text = ", ".join(f"{k}={v}" for k, v in stats.items())
+        err(f"  {node_id}: {text}")
 
 
 def _run_each(

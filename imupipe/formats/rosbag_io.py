@@ -674,12 +674,18 @@ class BagWriter:
             self._temp.rmdir()
         return self.path
 
-    def abort(self) -> None:
-        """Stop without finishing; the partial output stays at ``<path>.part``."""
+    def abort(self, *, keep: bool = True) -> None:
+        """Stop without finishing; the partial output stays at ``<path>.part`` unless
+        ``keep`` is False."""
         if self._writer is not None:
             self._writer.abort()
             self._writer = None
         self._closed = True
+        if not keep:
+            if self._temp.is_dir():
+                shutil.rmtree(self._temp, ignore_errors=True)
+            else:
+                self._temp.unlink(missing_ok=True)
 
     def set_custom_data(self, key: str, value: str) -> None:
         """ROS 2: a ``custom_data`` entry of ``metadata.yaml``; ROS 1 bags have none

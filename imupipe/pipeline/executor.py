@@ -10,6 +10,7 @@ source is closed.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from collections.abc import Iterator
@@ -42,12 +43,14 @@ class Executor:
         *,
         batch_size: int = DEFAULT_BATCH_SIZE,
         progress: Progress | None = None,
+        discard_on_error: bool = False,
     ):
         if batch_size < 1:
             raise ValueError("batch size must be at least 1")
         self.graph = graph
         self.batch_size = batch_size
         self.progress = progress
+        self.discard_on_error = discard_on_error
         self._pending = {node_id: len(graph.spec.nodes[node_id].inputs) for node_id in graph.nodes}
 
     def _expected_samples(self) -> int | None:
@@ -79,17 +82,18 @@ class Executor:
         except BaseException as exc:
             error = exc
         finally:
-            close_error = self._close()
+            close_error = self._close(discard=error is not None and self.discard_on_error)
             if self.progress is not None:
                 self.progress.close()
             report.seconds = time.perf_counter() - start
             report.node_stats = {i: s for i, n in self.graph.nodes.items() if (s := n.stats())}
-        if error is not None:
-            raise error
-        if close_error is not None:
-            raise close_error
-        if report.interrupted:
-            raise Interrupted("interrupted; every sink was flushed and closed")
+        failure = error or close_error
+        if failure is None and report.interrupted:
+            failure = Interrupted("interrupted; every sink was flushed and closed")
+        if failure is not None:
+            with contextlib.suppress(AttributeError):
+                failure.report = report  # the counters still matter after a failure
+            raise failure
         return report
 
     def _pump(self) -> int:
@@ -143,18 +147,24 @@ class Executor:
         except Exception as exc:
             raise NodeError(node_id, exc) from exc
 
-    def _close(self) -> BaseException | None:
+    def _close(self, *, discard: bool = False) -> BaseException | None:
         """Close every sink first (flush and finalise), then the other nodes.
 
         ``close`` is called on every node exactly once, even on nodes whose
-        ``open`` never ran, so it must be safe in that state. The first error
-        is kept and re-raised after everything was closed.
+        ``open`` never ran, so it must be safe in that state. With ``discard``
+        (a failed run of a job that must be all-or-nothing, like ``convert``)
+        sinks get ``abort()`` instead. The first error is kept and re-raised
+        after everything was closed.
         """
         first: BaseException | None = None
-        sinks = list(self.graph.sinks())
+        sinks = self.graph.sinks()
         for node_id in [*sinks, *(i for i in self.graph.nodes if i not in sinks)]:
+            node = self.graph.nodes[node_id]
             try:
-                self.graph.nodes[node_id].close()
+                if discard and node_id in sinks:
+                    sinks[node_id].abort()
+                else:
+                    node.close()
             except BaseException as exc:
                 log.error("node '%s' failed to close: %s", node_id, exc)
                 if first is None:
@@ -163,9 +173,17 @@ class Executor:
 
 
 def run_graph(
-    graph: BuiltGraph, *, batch_size: int = DEFAULT_BATCH_SIZE, progress: Progress | None = None
+    graph: BuiltGraph,
+    *,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    progress: Progress | None = None,
+    discard_on_error: bool = False,
 ) -> RunReport:
-    return Executor(graph, batch_size=batch_size, progress=progress).run()
+    """Run ``graph``. On an error, sinks keep what they wrote (a live recording must not
+    lose data) unless ``discard_on_error``; on Ctrl-C they always keep it."""
+    return Executor(
+        graph, batch_size=batch_size, progress=progress, discard_on_error=discard_on_error
+    ).run()
 
 
 __all__ = ["DEFAULT_BATCH_SIZE", "Executor", "RunReport", "run_graph"]

@@ -155,3 +155,8 @@ class Sink(Plugin):
     @abstractmethod
     def write(self, batch: Batch, input_id: str) -> None:
         """Consume one batch from input ``input_id``."""
+
+    def abort(self) -> None:
+        """The run failed and its output must not appear (``imupipe convert``): drop
+        what was written. Default: keep it, like ``close``."""
+        self.close()

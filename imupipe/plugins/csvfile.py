@@ -410,6 +410,11 @@ class CsvSink(Sink):
             out, self._out = self._out, None
             out.commit()
 
+    def abort(self) -> None:
+        if self._out is not None:
+            out, self._out = self._out, None
+            out.discard()
+
     def stats(self) -> dict:
         return {"rows": self.rows, "path": str(self.path)}
 

@@ -282,6 +282,11 @@ class RosbagSink(Sink):
             w, self._w = self._w, None
             w.close()
 
+    def abort(self) -> None:
+        if self._w is not None:
+            w, self._w = self._w, None
+            w.abort(keep=False)
+
     def stats(self) -> dict[str, Any]:
         return {"rows": self.rows, "path": str(self.path)}
 

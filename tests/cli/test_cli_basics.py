@@ -83,6 +83,7 @@ def test_runtime_failure_exits_1_with_one_clear_line(cli, tmp_path):
     r = cli("run", "g.yaml", cwd=tmp_path)
     assert r.returncode == 1
     assert "node 'imu'" in r.stderr and "in.csv:3" in r.stderr and "Traceback" not in r.stderr
+    assert "  imu: rows=" in r.stderr  # the run's counters are reported after a failure too
     r = cli("--debug", "run", "g.yaml", cwd=tmp_path)
     assert r.returncode == 1 and "Traceback" in r.stderr
 

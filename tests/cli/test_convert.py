@@ -288,3 +288,16 @@ sinks: {{out: {{plugin: memory, inputs: [cut]}}}}
         from imupipe.cli.convert import _number
 
         _number("12s", "--start")
+
+
+def test_a_conversion_that_fails_midway_leaves_no_output(cli, tmp_path):
+    lines = ["t_ns,accel_x [lsb],accel_y [lsb],accel_z [lsb]"]
+    lines += [f"{i}," + ",".join(["1"] * 3) for i in range(10000)]
+    lines.insert(9000, "9000,1,x,1")
+    (tmp_path / "in.csv").write_text("\n".join(lines) + "\n")
+    for out in ("out.csv", "out.mcap", "out.bag"):
+        r = cli("convert", "in.csv", out, cwd=tmp_path)
+        assert r.returncode == 1, r.stderr
+        assert "in.csv:9001" in r.stderr
+        assert not (tmp_path / out).exists()
+        assert not [p for p in tmp_path.iterdir() if ".part" in p.name], list(tmp_path.iterdir())
