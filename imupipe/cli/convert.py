@@ -14,7 +14,7 @@ import typer
 
 from imupipe.cli.common import err, guarded
 from imupipe.errors import ConfigError, DataError, GraphError
-from imupipe.pipeline.build import ParamError, build_graph
+from imupipe.pipeline.build import ParamError, build_graph, same_file
 from imupipe.pipeline.executor import DEFAULT_BATCH_SIZE, run_graph
 from imupipe.pipeline.graph import GraphSpec, NodeSpec
 from imupipe.pipeline.progress import Progress
@@ -89,18 +89,9 @@ def _inside(child: Path, parent: Path) -> bool:
         return False
 
 
-def _same(a: Path, b: Path) -> bool:
-    try:
-        if a.exists() and b.exists():
-            return a.samefile(b)
-    except OSError:
-        pass
-    return a.resolve() == b.resolve()
-
-
 def check_not_input(src: Path, dst: Path) -> None:
     """Refuse an output that would overwrite (or delete, or sit inside) the input."""
-    clash = _same(src, dst) or (src.is_dir() and _inside(dst, src)) or _inside(src, dst)
+    clash = same_file(src, dst) or (src.is_dir() and _inside(dst, src)) or _inside(src, dst)
     if clash:
         raise ConfigError(f"refusing to overwrite the input {src} (choose another output)")
 

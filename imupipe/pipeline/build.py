@@ -339,7 +339,8 @@ def _negotiate(
     return schemas
 
 
-def _same_file(a: Path, b: Path) -> bool:
+def same_file(a: Path, b: Path) -> bool:
+    """Do two paths name the same file (hard links included)?"""
     try:
         if a.exists() and b.exists():
             return a.samefile(b)
@@ -362,7 +363,7 @@ def _check_overwrites(
             continue
         for out in node.output_paths():
             for src_id, path in inputs:
-                if _same_file(out, path):
+                if same_file(out, path):
                     n = spec.nodes[node_id]
                     problems.append(
                         spec.diag(

@@ -19,8 +19,9 @@ from imupipe.formats.mcap_write import McapLogWriter
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import ParamError
-from imupipe.pipeline.plugin import Sink, Source
+from imupipe.pipeline.plugin import Source
 from imupipe.pipeline.schema import Schema
+from imupipe.plugins._logsink import LogSink
 
 _ENCODINGS = {"cdr": 2, "ros1": 1}
 
@@ -263,7 +264,7 @@ class McapSinkParams(ls.LogSinkParams):
     )
 
 
-class McapSink(Sink):
+class McapSink(LogSink):
     """Writes MCAP (ROS 2 profile, zstd chunks, indexes, statistics, summary) with the
     topics of interfaces.md §5: raw lsb fields to /imupipe/raw; physical accel/gyro to
     /imu/data_raw (/imu/data with orientation when there is a dcm); mag to /imu/mag;
@@ -274,29 +275,14 @@ class McapSink(Sink):
     name = "mcap"
     summary = "Write MCAP (ROS 2 profile: sensor_msgs + imupipe_msgs topics)"
     Params = McapSinkParams
-    max_inputs = 1
 
     def __init__(self, params: McapSinkParams, ctx):
         super().__init__(params, ctx)
-        self.path = Path(params.path)
-        self.plan: ls.WritePlan | None = None
-        self._w: McapLogWriter | None = None
-        self.rows = 0
         if self.path.is_dir():
             raise ParamError("path", f"{self.path} is a folder, not an MCAP file")
 
-    def output_paths(self) -> list[Path]:
-        return [self.path]
-
-    def accept(self, schemas: Mapping[str, Schema]) -> None:
-        (schema,) = schemas.values()
-        self.plan = ls.plan_write(schema, self.params.fields, self.ctx.log)
-        self.schemas = dict(schemas)
-
-    def open(self) -> None:
-        assert self.plan is not None
+    def open_writer(self, plan: ls.WritePlan) -> McapLogWriter:
         p = self.params
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         w = McapLogWriter(
             self.path,
             chunk_size=p.chunk_size,
@@ -305,36 +291,9 @@ class McapSink(Sink):
             overwrite=True,
         )
         w.open()
-        self._w = w
-        for topic in self.plan.topics:
-            w.add_channel(topic, metadata=self.plan.channel_metadata(topic))
-
-    def write(self, batch: Batch, input_id: str) -> None:
-        assert self._w is not None and self.plan is not None
-        fields, log_time = ls.encode_fields(batch, self.plan)
-        for topic, names in self.plan.topics.items():
-            self._w.write_fields(
-                topic,
-                batch.t_ns,
-                {n: fields[n] for n in names},
-                self.plan.units,
-                log_time_ns=log_time,
-                frame_id=self.params.frame_id,
-            )
-        self.rows += len(batch)
-
-    def close(self) -> None:
-        if self._w is not None:
-            w, self._w = self._w, None
-            w.close()
-
-    def abort(self) -> None:
-        if self._w is not None:
-            w, self._w = self._w, None
-            w.abort(keep=False)
-
-    def stats(self) -> dict[str, Any]:
-        return {"rows": self.rows, "path": str(self.path)}
+        for topic in plan.topics:
+            w.add_channel(topic, metadata=plan.channel_metadata(topic))
+        return w
 
 
 @hookimpl

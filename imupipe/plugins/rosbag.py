@@ -7,7 +7,7 @@ shared logic is :mod:`imupipe.formats.log_streams`); the bag I/O is
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -19,8 +19,9 @@ from imupipe.formats.rosbag_io import BagWriter, bag_topics, iter_messages
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import ParamError
-from imupipe.pipeline.plugin import Sink, Source
+from imupipe.pipeline.plugin import Source
 from imupipe.pipeline.schema import Schema
+from imupipe.plugins._logsink import LogSink
 
 _STORAGE_SUFFIXES = (".db3", ".mcap")
 
@@ -201,7 +202,7 @@ class RosbagSinkParams(ls.LogSinkParams):
     )
 
 
-class RosbagSink(Sink):
+class RosbagSink(LogSink):
     """Writes a ROS 1 .bag or a ROS 2 bag folder with the topics of interfaces.md §5
     (the same as the mcap sink), ROS 1 / ROS 2 message definitions embedded. The bag
     time is t_host_ns when the stream has it, else t_ns; header stamps are t_ns. The
@@ -210,11 +211,9 @@ class RosbagSink(Sink):
     name = "rosbag"
     summary = "Write a ROS 1 .bag or a ROS 2 bag folder (sqlite3 or mcap storage)"
     Params = RosbagSinkParams
-    max_inputs = 1
 
     def __init__(self, params: RosbagSinkParams, ctx):
         super().__init__(params, ctx)
-        self.path = Path(params.path)
         fmt = params.format or ("bag" if self.path.suffix == ".bag" else "ros2")
         self.kind = "ros1" if fmt == "bag" else "ros2"
         comp = params.compression
@@ -232,23 +231,13 @@ class RosbagSink(Sink):
                 )
         elif self.path.exists() and self.kind == "ros2":
             raise ParamError("path", f"{self.path} is a file; a ROS 2 bag is a folder")
-        self.plan: ls.WritePlan | None = None
-        self._w: BagWriter | None = None
-        self.rows = 0
 
     def output_paths(self) -> list[Path]:
         if self.path.is_dir():
             return [self.path, *sorted(self.path.iterdir())]
         return [self.path]
 
-    def accept(self, schemas: Mapping[str, Schema]) -> None:
-        (schema,) = schemas.values()
-        self.plan = ls.plan_write(schema, self.params.fields, self.ctx.log)
-        self.schemas = dict(schemas)
-
-    def open(self) -> None:
-        assert self.plan is not None
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+    def open_writer(self, plan: ls.WritePlan) -> BagWriter:
         w = BagWriter(
             self.path,
             kind=self.kind,  # type: ignore[arg-type]
@@ -257,38 +246,11 @@ class RosbagSink(Sink):
             overwrite=True,
         )
         w.open()
-        self._w = w
-        for topic in self.plan.topics:
+        for topic in plan.topics:
             w.add_topic(topic)
-        w.set_custom_data(ls.META_SCHEMA, self.plan.schema_json())
-        w.set_custom_data(ls.META_TOPICS, self.plan.topics_json())
-
-    def write(self, batch: Batch, input_id: str) -> None:
-        assert self._w is not None and self.plan is not None
-        fields, log_time = ls.encode_fields(batch, self.plan)
-        for topic, names in self.plan.topics.items():
-            self._w.write_fields(
-                topic,
-                batch.t_ns,
-                {n: fields[n] for n in names},
-                self.plan.units,
-                log_time_ns=log_time,
-                frame_id=self.params.frame_id,
-            )
-        self.rows += len(batch)
-
-    def close(self) -> None:
-        if self._w is not None:
-            w, self._w = self._w, None
-            w.close()
-
-    def abort(self) -> None:
-        if self._w is not None:
-            w, self._w = self._w, None
-            w.abort(keep=False)
-
-    def stats(self) -> dict[str, Any]:
-        return {"rows": self.rows, "path": str(self.path)}
+        w.set_custom_data(ls.META_SCHEMA, plan.schema_json())
+        w.set_custom_data(ls.META_TOPICS, plan.topics_json())
+        return w
 
 
 @hookimpl

@@ -1,0 +1,72 @@
+"""What the ``mcap`` and ``rosbag`` sinks share: the topic plan and the write loop.
+
+Both write the interfaces.md §5 topics through a writer with the same interface
+(``write_fields``, ``close``, ``abort``); a subclass only says how to open its writer.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from imupipe.formats import log_streams as ls
+from imupipe.pipeline.batch import Batch
+from imupipe.pipeline.plugin import Sink
+from imupipe.pipeline.schema import Schema
+
+
+class LogSink(Sink):
+    max_inputs = 1
+
+    def __init__(self, params, ctx):
+        super().__init__(params, ctx)
+        self.path = Path(params.path)
+        self.plan: ls.WritePlan | None = None
+        self._w: Any = None
+        self.rows = 0
+
+    def output_paths(self) -> list[Path]:
+        return [self.path]
+
+    def accept(self, schemas: Mapping[str, Schema]) -> None:
+        (schema,) = schemas.values()
+        self.plan = ls.plan_write(schema, self.params.fields, self.ctx.log)
+        self.schemas = dict(schemas)
+
+    @abstractmethod
+    def open_writer(self, plan: ls.WritePlan) -> Any:
+        """Create and open the writer, with every topic of ``plan`` registered."""
+
+    def open(self) -> None:
+        assert self.plan is not None
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._w = self.open_writer(self.plan)
+
+    def write(self, batch: Batch, input_id: str) -> None:
+        assert self._w is not None and self.plan is not None
+        fields, log_time = ls.encode_fields(batch, self.plan)
+        for topic, names in self.plan.topics.items():
+            self._w.write_fields(
+                topic,
+                batch.t_ns,
+                {n: fields[n] for n in names},
+                self.plan.units,
+                log_time_ns=log_time,
+                frame_id=self.params.frame_id,
+            )
+        self.rows += len(batch)
+
+    def close(self) -> None:
+        if self._w is not None:
+            w, self._w = self._w, None
+            w.close()
+
+    def abort(self) -> None:
+        if self._w is not None:
+            w, self._w = self._w, None
+            w.abort(keep=False)
+
+    def stats(self) -> dict[str, Any]:
+        return {"rows": self.rows, "path": str(self.path)}
