@@ -72,8 +72,7 @@ def test_help_survives_rich_markup(path):
 def imupipe_script() -> str:
     """The installed console script (completion scripts are named after the program)."""
     script = Path(sys.executable).parent / "imupipe"
-    if not script.exists():
-        pytest.skip("the imupipe console script is not next to this interpreter")
+    assert script.exists(), "install the project (pip install -e .): no imupipe script"
     return str(script)
 
 

@@ -96,11 +96,9 @@ def test_usage_errors_exit_2_with_one_clear_line(cli, tmp_path):
 
 
 def test_mcap_logs_plot_too(cli, tmp_path):
-    if load_registry().get("source", "mcap") is None:
-        pytest.skip("no mcap source installed")
+    assert load_registry().get("source", "mcap") is not None
     r = cli("convert", str(RAW), "raw.mcap", cwd=tmp_path)
-    if r.returncode != 0:
-        pytest.skip(f"imupipe convert failed: {r.stderr}")
+    assert r.returncode == 0, r.stderr
     r = cli("plot", "raw.mcap", "-o", "m.png", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     png_size(tmp_path / "m.png")

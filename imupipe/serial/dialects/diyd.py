@@ -10,6 +10,8 @@ frame is still found.
 
 from __future__ import annotations
 
+from abc import abstractmethod
+
 import numpy as np
 
 from imupipe.serial.dialects.base import (
@@ -261,8 +263,9 @@ class DIYdParser(Parser):
     def _payloads(arr: np.ndarray, pos: np.ndarray, layout: MessageLayout) -> np.ndarray:
         return arr[(pos + HEADER_SIZE)[:, None] + np.arange(layout.length)]
 
-    def _decode(self, arr, pos, ids, host_ns) -> SampleChunk:  # pragma: no cover
-        raise NotImplementedError
+    @abstractmethod
+    def _decode(self, arr, pos, ids, host_ns) -> SampleChunk:
+        """Turn the frames found at ``pos`` (message ``ids``) into samples."""
 
 
 class RawParser(DIYdParser):
