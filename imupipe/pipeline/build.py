@@ -16,7 +16,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from imupipe.errors import Diagnostic, GraphError, ImupipeError, SchemaMismatch
-from imupipe.pipeline.graph import GraphSpec, NodeSpec, _did_you_mean
+from imupipe.pipeline.graph import GraphSpec, NodeSpec, suggestion
 from imupipe.pipeline.plugin import NodeContext, Plugin, Sink, Source, Stage
 from imupipe.pipeline.schema import Schema
 from imupipe.registry import Registry, load_registry
@@ -126,7 +126,7 @@ def _resolve_plugin(
     if elsewhere:
         hint = f" ('{n.plugin}' is a {' and a '.join(elsewhere)} plugin, not a {n.kind})"
     else:
-        hint = _did_you_mean(n.plugin, registry.names(n.kind))
+        hint = suggestion(n.plugin, registry.names(n.kind))
         if not hint:
             hint = f" (known {n.kind}s: {', '.join(registry.names(n.kind))})"
     problems.append(
@@ -144,7 +144,7 @@ def _validate_params(
     if preset_name is not None and "preset" in fields:
         section = registry.preset(str(preset_name), cls.name)
         if section is None:
-            hint = _did_you_mean(str(preset_name), sorted(registry.presets))
+            hint = suggestion(str(preset_name), sorted(registry.presets))
             problems.append(
                 spec.diag(
                     n.where(("preset",)), f"{_label(n)}: unknown preset '{preset_name}'{hint}"
@@ -170,7 +170,7 @@ def _param_diag(spec: GraphSpec, n: NodeSpec, cls: type[Plugin], err: dict) -> D
         return spec.diag(n.pos, f"{where}: missing required parameter '{dotted}'")
     if kind == "extra_forbidden":
         options = list(cls.Params.model_fields) if len(loc) == 1 else []
-        hint = _did_you_mean(str(loc[-1]), options)
+        hint = suggestion(str(loc[-1]), options)
         if not hint and options:
             hint = f" (parameters: {', '.join(options)})"
         return spec.diag(n.where(loc, key=True), f"{where}: unknown parameter '{dotted}'{hint}")
@@ -225,7 +225,7 @@ def _check_inputs(
             target = spec.nodes.get(up)
             if target is None:
                 problems.append(
-                    spec.diag(pos, f"{_label(n)}: unknown input '{up}'{_did_you_mean(up, ids)}")
+                    spec.diag(pos, f"{_label(n)}: unknown input '{up}'{suggestion(up, ids)}")
                 )
                 ok = False
             elif target.kind == "sink":

@@ -80,7 +80,8 @@ class GraphSpec:
         return Diagnostic(self.file, pos.line, pos.column, message)
 
 
-def _did_you_mean(word: str, options: list[str]) -> str:
+def suggestion(word: str, options: list[str]) -> str:
+    """`` (did you mean 'x'?)`` for the closest of ``options``, or ``""``."""
     from imupipe.registry import did_you_mean
 
     match = did_you_mean(word, options)
@@ -144,7 +145,7 @@ def parse_graph(text: str, file: str, base_dir: Path) -> tuple[GraphSpec, list[D
                     kpos,
                     f"unknown top-level key '{key}'"
                     + (
-                        _did_you_mean(str(key), list(TOP_LEVEL_KEYS))
+                        suggestion(str(key), list(TOP_LEVEL_KEYS))
                         or f" (allowed: {', '.join(TOP_LEVEL_KEYS)})"
                     ),
                 )
@@ -270,7 +271,7 @@ def apply_overrides(spec: GraphSpec, overrides: list[str]) -> list[Diagnostic]:
                     where.file,
                     0,
                     0,
-                    f"there is no node '{node_id}' in {section}{_did_you_mean(node_id, ids)}",
+                    f"there is no node '{node_id}' in {section}{suggestion(node_id, ids)}",
                 )
             )
             continue
