@@ -41,6 +41,8 @@ import math
 
 import numpy as np
 
+from imupipe.algorithm.quaternion import quat_from_rotmat, rotmat_from_quat
+
 from .dcm import initial_dcm
 
 __all__ = [
@@ -72,47 +74,6 @@ def _import(name: str):
     except ImportError as exc:
         pkg = "vqf" if name == "vqf" else "ahrs"
         raise ImportError(f"the {name} estimator needs the '{pkg}' package; {_EXTRA_HINT}") from exc
-
-
-def _rotmat(q) -> np.ndarray:
-    """``R`` with ``R·v = q ⊗ v ⊗ q*`` for unit quaternions ``(n, 4)`` scalar first."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    r = np.empty((*q.shape[:-1], 3, 3))
-    r[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    r[..., 0, 1] = 2 * (x * y - w * z)
-    r[..., 0, 2] = 2 * (x * z + w * y)
-    r[..., 1, 0] = 2 * (x * y + w * z)
-    r[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    r[..., 1, 2] = 2 * (y * z - w * x)
-    r[..., 2, 0] = 2 * (x * z - w * y)
-    r[..., 2, 1] = 2 * (y * z + w * x)
-    r[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return r
-
-
-def _quat_of_rotmat(r: np.ndarray) -> np.ndarray:
-    """Unit quaternion of one rotation matrix (Shepperd)."""
-    m = np.asarray(r, dtype=np.float64)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    k = int(np.argmax([tr, m[0, 0], m[1, 1], m[2, 2]]))
-    if k == 0:
-        t = math.sqrt(1.0 + tr) * 2
-        q = [0.25 * t, (m[2, 1] - m[1, 2]) / t, (m[0, 2] - m[2, 0]) / t, (m[1, 0] - m[0, 1]) / t]
-    else:
-        i = k - 1
-        j = (i + 1) % 3
-        kk = (i + 2) % 3
-        t = math.sqrt(1.0 + m[i, i] - m[j, j] - m[kk, kk]) * 2
-        q = [0.0, 0.0, 0.0, 0.0]
-        q[0] = (m[kk, j] - m[j, kk]) / t
-        q[1 + i] = 0.25 * t
-        q[1 + j] = (m[j, i] + m[i, j]) / t
-        q[1 + kk] = (m[kk, i] + m[i, kk]) / t
-    qa = np.array(q)
-    qa /= np.linalg.norm(qa)
-    return -qa if qa[0] < 0 else qa
 
 
 def _as_batch(t_ns, gyro, accel, mag, *, need_mag: bool):
@@ -195,7 +156,7 @@ class VQFStream:
         else:
             q = self._filter.updateBatch(g, a)["quat6D"]
         self.samples += n
-        return np.swapaxes(_ENU_TO_NWU @ _rotmat(q), -1, -2)
+        return np.swapaxes(_ENU_TO_NWU @ rotmat_from_quat(q), -1, -2)
 
 
 def vqf_dcm(
@@ -226,7 +187,7 @@ def vqf_dcm(
         ts = float(np.median(np.diff(t))) / 1e9
     out = vqf.offlineVQF(g, a, m, float(ts), params or None)
     q = out["quat9D"] if m is not None else out["quat6D"]
-    return np.swapaxes(_ENU_TO_NWU @ _rotmat(q), -1, -2)
+    return np.swapaxes(_ENU_TO_NWU @ rotmat_from_quat(q), -1, -2)
 
 
 # --------------------------------------------------------------------------- Madgwick
@@ -288,7 +249,7 @@ class MadgwickStream:
                         dcm0 = initial_dcm(self._acc_sum, self._mag_sum)
                     except ValueError:
                         continue
-                    self.q = _quat_of_rotmat(dcm0.T)
+                    self.q = quat_from_rotmat(dcm0.T)
                     self.prev_t_ns = int(t[i])
                     out[i] = dcm0
                 continue
@@ -311,7 +272,7 @@ class MadgwickStream:
                     self.held += 1
             else:
                 self.held += 1
-            out[i] = _rotmat(self.q).T
+            out[i] = rotmat_from_quat(self.q).T
         return out
 
 
