@@ -19,9 +19,7 @@ from imupipe.formats.mcap_write import McapLogWriter
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import ParamError
-from imupipe.pipeline.plugin import Source
-from imupipe.pipeline.schema import Schema
-from imupipe.plugins._logsink import LogSink
+from imupipe.plugins._logplugins import LogSink, LogSource
 
 _ENCODINGS = {"cdr": 2, "ros1": 1}
 
@@ -152,7 +150,7 @@ class McapSourceParams(ls.LogSourceParams):
     pass
 
 
-class McapSource(Source):
+class McapSource(LogSource):
     """Reads the imupipe topics (interfaces.md §5) and the standard sensor_msgs topics of
     any MCAP file (ROS 2 cdr or ROS 1 encoding) into one stream: one row per message of
     the primary topic (the Imu topic, else /imupipe/raw), the other topics joined by
@@ -165,42 +163,19 @@ class McapSource(Source):
 
     def __init__(self, params: McapSourceParams, ctx):
         super().__init__(params, ctx)
-        self.path = Path(params.path)
-        self.plan: ls.ReadPlan | None = None
-        self.inventory: ls.LogInventory | None = None
-        self._merger: ls.StreamMerger | None = None
         self._scan: McapScan | None = None
 
     def input_paths(self) -> list[Path]:
         return [self.path]
 
-    def _plan(self) -> ls.ReadPlan:
-        if self.plan is None:
-            if not self.path.is_file():
-                raise ParamError("path", f"no such file: {self.path}")
-            self.inventory = mcap_inventory(self.path)
-            self.plan = ls.plan_read(self.inventory, self.params)
-        return self.plan
-
-    def schema(self) -> Schema:
-        return self._plan().schema
-
-    def total_hint(self) -> int | None:
-        plan = self._plan()
-        assert self.inventory is not None
-        return self.inventory.topics[plan.primary.topic].count
+    def read_inventory(self) -> ls.LogInventory:
+        if not self.path.is_file():
+            raise ParamError("path", f"no such file: {self.path}")
+        return mcap_inventory(self.path)
 
     def batches(self, batch_size: int) -> Iterator[Batch]:
         plan = self._plan()
-        p = self.params
-        self._merger = merger = ls.StreamMerger(
-            plan,
-            batch_size=batch_size,
-            join=p.join,
-            max_age_s=p.max_age,
-            reorder_window_s=p.reorder_window,
-            logger=self.ctx.log,
-        )
+        merger = self.new_merger(batch_size)
         self._scan = scan = McapScan(self.path, topics=plan.topic_names())
         wanted = {t.topic: (t.msgtype, t.ros_version) for t in plan.topics}
         feeds: dict[int, tuple[Any, Any] | None] = {}
@@ -240,8 +215,7 @@ class McapSource(Source):
 
     def stats(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
-        if self._merger is not None:
-            out.update(self._merger.stats())
+        out.update(super().stats())
         if self._scan is not None and self._scan.truncated:
             out["truncated_at"] = self._scan.truncated_at
         return out

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 from pydantic import Field as ParamField
 from ruamel.yaml import YAML
@@ -19,9 +19,7 @@ from imupipe.formats.rosbag_io import BagWriter, bag_topics, iter_messages
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import ParamError
-from imupipe.pipeline.plugin import Source
-from imupipe.pipeline.schema import Schema
-from imupipe.plugins._logsink import LogSink
+from imupipe.plugins._logplugins import LogSink, LogSource
 
 _STORAGE_SUFFIXES = (".db3", ".mcap")
 
@@ -120,7 +118,7 @@ class RosbagSourceParams(ls.LogSourceParams):
     pass
 
 
-class RosbagSource(Source):
+class RosbagSource(LogSource):
     """Reads the imupipe topics (interfaces.md §5) and standard sensor_msgs topics of a
     ROS 1 .bag or a ROS 2 bag folder (sqlite3 or mcap storage) into one stream, exactly
     like the mcap source: one row per message of the primary topic, the other topics
@@ -132,42 +130,20 @@ class RosbagSource(Source):
 
     def __init__(self, params: RosbagSourceParams, ctx):
         super().__init__(params, ctx)
-        self.path = Path(params.path)
-        self.plan: ls.ReadPlan | None = None
-        self.inventory: ls.LogInventory | None = None
         self._target: Path | None = None
-        self._merger: ls.StreamMerger | None = None
 
     def input_paths(self) -> list[Path]:
         if self.path.is_dir():
             return [self.path, *sorted(self.path.iterdir())]
         return [self.path]
 
-    def _plan(self) -> ls.ReadPlan:
-        if self.plan is None:
-            self.inventory, self._target = bag_inventory(self.path)
-            self.plan = ls.plan_read(self.inventory, self.params)
-        return self.plan
-
-    def schema(self) -> Schema:
-        return self._plan().schema
-
-    def total_hint(self) -> int | None:
-        plan = self._plan()
-        assert self.inventory is not None
-        return self.inventory.topics[plan.primary.topic].count
+    def read_inventory(self) -> ls.LogInventory:
+        inventory, self._target = bag_inventory(self.path)
+        return inventory
 
     def batches(self, batch_size: int) -> Iterator[Batch]:
         plan = self._plan()
-        p = self.params
-        self._merger = merger = ls.StreamMerger(
-            plan,
-            batch_size=batch_size,
-            join=p.join,
-            max_age_s=p.max_age,
-            reorder_window_s=p.reorder_window,
-            logger=self.ctx.log,
-        )
+        merger = self.new_merger(batch_size)
         assert self._target is not None
         wanted = {t.topic: t.msgtype for t in plan.topics}
         norm: dict[str, str | None] = {}
@@ -185,9 +161,6 @@ class RosbagSource(Source):
                 gen.close()
 
         yield from ls.merge_messages(messages(), merger)
-
-    def stats(self) -> dict[str, Any]:
-        return self._merger.stats() if self._merger is not None else {}
 
 
 class RosbagSinkParams(ls.LogSinkParams):

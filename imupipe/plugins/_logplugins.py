@@ -1,7 +1,10 @@
-"""What the ``mcap`` and ``rosbag`` sinks share: the topic plan and the write loop.
+"""What the ``mcap`` and ``rosbag`` plugins share.
 
-Both write the interfaces.md §5 topics through a writer with the same interface
-(``write_fields``, ``close``, ``abort``); a subclass only says how to open its writer.
+Sources: the read plan (which topics make the stream, decided at build time from the
+log's inventory) and the merger that joins the topics into rows; a subclass says how
+to take the inventory and how to feed the messages. Sinks: the topic plan and the
+write loop, through a writer with the same interface (``write_fields``, ``close``,
+``abort``); a subclass only says how to open its writer.
 """
 
 from __future__ import annotations
@@ -13,8 +16,50 @@ from typing import Any
 
 from imupipe.formats import log_streams as ls
 from imupipe.pipeline.batch import Batch
-from imupipe.pipeline.plugin import Sink
+from imupipe.pipeline.plugin import Sink, Source
 from imupipe.pipeline.schema import Schema
+
+
+class LogSource(Source):
+    def __init__(self, params, ctx):
+        super().__init__(params, ctx)
+        self.path = Path(params.path)
+        self.plan: ls.ReadPlan | None = None
+        self.inventory: ls.LogInventory | None = None
+        self._merger: ls.StreamMerger | None = None
+
+    @abstractmethod
+    def read_inventory(self) -> ls.LogInventory:
+        """What the log holds (topics, types, counts), without reading every message."""
+
+    def _plan(self) -> ls.ReadPlan:
+        if self.plan is None:
+            self.inventory = self.read_inventory()
+            self.plan = ls.plan_read(self.inventory, self.params)
+        return self.plan
+
+    def schema(self) -> Schema:
+        return self._plan().schema
+
+    def total_hint(self) -> int | None:
+        plan = self._plan()
+        assert self.inventory is not None
+        return self.inventory.topics[plan.primary.topic].count
+
+    def new_merger(self, batch_size: int) -> ls.StreamMerger:
+        p = self.params
+        self._merger = ls.StreamMerger(
+            self._plan(),
+            batch_size=batch_size,
+            join=p.join,
+            max_age_s=p.max_age,
+            reorder_window_s=p.reorder_window,
+            logger=self.ctx.log,
+        )
+        return self._merger
+
+    def stats(self) -> dict[str, Any]:
+        return self._merger.stats() if self._merger is not None else {}
 
 
 class LogSink(Sink):
