@@ -16,38 +16,9 @@ from imupipe.errors import GraphError, Interrupted, NodeError
 from imupipe.serial import Faults, PtyEmulator, make_parser
 from imupipe.serial.emulator import encode_units
 from imupipe.testing import build_yaml, run_yaml
+from tests.serial.records import attitude_records, raw_records
 
 RAW_FIELDS = ("accel", "temp", "gyro", "mag", "mag_ref")
-
-
-def raw_records(n: int, seed: int = 0, t0_ms: int = 1000) -> dict:
-    rng = np.random.default_rng(seed)
-
-    def i16(*shape):
-        return rng.integers(-32768, 32768, shape).astype(np.int64)
-
-    return {
-        "t_ns": (t0_ms + np.arange(n, dtype=np.int64) * 20) * 1_000_000,
-        "accel": i16(n, 3),
-        "temp": i16(n),
-        "gyro": i16(n, 3),
-        "mag": i16(n, 3),
-        "mag_ref": i16(n, 3),
-    }
-
-
-def attitude_records(n: int, seed: int = 0) -> dict:
-    rng = np.random.default_rng(seed)
-    ang = np.column_stack(
-        [rng.uniform(-170, 170, n), rng.uniform(-60, 60, n), rng.uniform(-179, 179, n)]
-    )
-    dcm = np.repeat(np.eye(3)[None], n, axis=0) + rng.uniform(-0.3, 0.3, (n, 3, 3))
-    return {
-        "t_ns": np.arange(n, dtype=np.int64) * 20_000_000,
-        "dcm": dcm,
-        "angles": ang,
-        "angles2": ang[:, ::-1].copy(),
-    }
 
 
 def graph(port: str, sink: str = "{plugin: memory}", **params) -> str:
