@@ -259,6 +259,8 @@ def w_jit_cold() -> dict:
     t1 = time.perf_counter()
     from imupipe.algorithm import angles, dcm
     from imupipe.formats import csv_codec
+    from imupipe.pipeline.batch import Batch
+    from imupipe.pipeline.schema import Field, Schema
 
     d = physical(2000)
     seed = dcm.InitAccumulator(20).update(d["t_ns"], d["accel"], d["mag"])
@@ -269,10 +271,8 @@ def w_jit_cold() -> dict:
     angles.formula1(out[20:], backend="numba")
     buf = np.frombuffer(b"1,2\n3,4\n", np.uint8)
     dcm.jit_kernel(csv_codec._parse_int_rows)(buf, 2, 44, np.empty((2, 2), np.int64))
-    text = np.frombuffer(b"[[1],[2]][[0.5],[1.5]]", np.uint8)
-    starts = np.array([0, 9], np.int64)
-    closes = np.array([[3, 6], [13, 19]], np.int64)
-    dcm.jit_kernel(csv_codec._merge_json_rows)(text, starts, closes, 2, np.empty(30, np.uint8))
+    batch = Batch(d["t_ns"][:3], {"gyro": d["gyro"][:3]})
+    csv_codec.RowBlock(batch, Schema((Field("gyro", (3,), "deg/s"),))).render()
     t2 = time.perf_counter()
     return {"samples": 0, "seconds": t2 - t0, "import_s": t1 - t0, "compile_s": t2 - t1}
 
@@ -307,6 +307,9 @@ class Bench:
         # current numpy; workers run without them (see bench/README.md).
         self.openblas = {k: self.env.pop(k) for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
                          if k in self.env}  # fmt: skip
+        # An installed package has its bytecode compiled; with PYTHONDONTWRITEBYTECODE
+        # set (some shells here set it) every run would recompile imupipe's modules.
+        self.no_bytecode = self.env.pop("PYTHONDONTWRITEBYTECODE", None) is not None
 
     def best(self, name: str, repeat: int, env: dict | None = None, **kwargs) -> dict | None:
         """The fastest of ``repeat`` runs (the others were slowed by someone else)."""
@@ -433,6 +436,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     if b.openblas:
         print(f"(workers run without {', '.join(b.openblas)}; see bench/README.md)")
+    if b.no_bytecode:
+        print("(workers run without PYTHONDONTWRITEBYTECODE; see bench/README.md)")
     mcap = have_mcap_plugins()
     steal0 = cpu_steal()
     results: dict[str, dict | None] = {}

@@ -1,19 +1,21 @@
 """Canonical CSV (interfaces.md §4): header layout, fast reading and exact writing.
 
 Writing is exact and fast: floats use the shortest representation that reads back
-to the same float64 (Python's ``repr``), produced in bulk by orjson and patched
-row by row only where ``repr`` would differ (exponents, non-finite values,
-missing cells); the cells are joined into lines by a numba kernel on long streams
-(per-row Python otherwise). Reading takes the file in blocks of whole lines
+to the same float64 (Python's ``repr``). On long streams one numba kernel
+(:mod:`imupipe.formats.csv_kernels`) writes whole lines and releases the GIL, so the CSV
+sink runs it on its writer thread (:class:`RowBlock`); short streams, which never start
+numba, use orjson in bulk, patched row by row where ``repr`` would differ (exponents,
+non-finite values, missing cells). Reading takes the file in blocks of whole lines
 (:func:`iter_blocks`) and parses each block at once, with no Python object per line:
 integer-only CSV (raw recordings) with a numba kernel on long files, anything else with
 numpy's C parser; a block that either refuses goes to a careful per-line parser, which
-also locates bad rows. Both ways give the same bytes and arrays.
+also locates bad rows. Every way gives the same bytes and arrays.
 """
 
 from __future__ import annotations
 
 import csv
+import functools
 import gzip
 import io
 import re
@@ -376,67 +378,43 @@ def _py_cell(value, is_int: bool, present: bool) -> str:
     return str(int(value)) if is_int else repr(float(value))
 
 
-def _merge_json_rows(text, starts, closes, n, out):  # pragma: no cover - numba
-    """CSV lines from JSON arrays of rows: ``text`` holds one ``[[a,b],[c,d],...]`` per
-    column block (block ``b`` starts at ``starts[b]``; ``closes[b]`` indexes the
-    positions of its rows' ``]``), ``n`` rows each. Row ``i`` of the result is the
-    blocks' row ``i`` joined by commas. Fills ``out``; returns the ``n + 1`` row
-    offsets (the first 0)."""
-    k = len(starts)
-    ends = np.empty(n + 1, np.int64)
-    ends[0] = 0
-    o = 0
-    for r in range(n):
-        for b in range(k):
-            if b:
-                out[o] = 44
-                o += 1
-            stop = closes[b, r]
-            p = starts[b] + 2 if r == 0 else closes[b, r - 1] + 3
-            size = stop - p
-            out[o : o + size] = text[p:stop]
-            o += size
-        out[o] = 10
-        o += 1
-        ends[r + 1] = o
-    return ends
-
-
 def format_rows(batch: Batch, schema: Schema, *, compiled: bool = False) -> bytes:
     """The CSV data lines of ``batch`` (fields in ``schema`` order), as UTF-8 bytes.
 
-    ``compiled``: join the cells with a numba kernel instead of per-row Python bytes
-    objects (the same bytes; for long streams, where numba's start-up pays off)."""
+    ``compiled``: format with the numba kernel (:class:`RowBlock`) instead of orjson;
+    the same bytes, for long streams, where numba's start-up pays off."""
     n = len(batch)
     if n == 0:
         return b""
-    # Flatten to one 2-D block per run of same-dtype columns, in column order.
-    blocks: list[tuple[bool, list[np.ndarray]]] = [(True, [batch.t_ns.reshape(n, 1)])]
+    if compiled and RowBlock.supports(schema):
+        return bytes(RowBlock(batch, schema).render())
+    # Flatten to one 2-D block per run of same-kind columns, in column order: int64,
+    # uint64 (kept apart, as int64 cannot hold it all) or float64.
+    blocks: list[tuple[type, list[np.ndarray]]] = [(np.int64, [batch.t_ns.reshape(n, 1)])]
     special = np.zeros(n, bool)
     for f in schema.fields:
         col = batch.columns[f.name].reshape(n, -1)
-        is_int = f.dtype.kind in "iu"
+        kind = np.uint64 if f.dtype == np.uint64 else np.int64 if f.dtype.kind in "iu" else None
         mask = batch.present.get(f.name)
         if mask is not None:
             special |= ~mask
-        if not is_int:
+        if kind is None:
+            kind = np.float64
             a = np.abs(col)
             with np.errstate(invalid="ignore"):
                 odd = ~np.isfinite(col) | ((a < 1e-4) & (a != 0)) | (a >= 1e16)
             special |= odd.any(axis=1)
-        if blocks[-1][0] == is_int:
+        if blocks[-1][0] is kind:
             blocks[-1][1].append(col)
         else:
-            blocks.append((is_int, [col]))
+            blocks.append((kind, [col]))
     texts = []
-    for is_int, cols in blocks:
+    for kind, cols in blocks:
         block = np.concatenate(cols, axis=1) if len(cols) > 1 else cols[0]
-        if not is_int:
+        if kind is np.float64:
             block = np.where(np.isfinite(block), block, 0.0)  # patched below
-        block = np.ascontiguousarray(block.astype(np.int64 if is_int else np.float64, copy=False))
+        block = np.ascontiguousarray(block.astype(kind, copy=False))
         texts.append(orjson.dumps(block, option=orjson.OPT_SERIALIZE_NUMPY))
-    if compiled:
-        return _merge_compiled(texts, n, special, batch, schema)
     parts = [t[2:-2].split(b"],[") for t in texts]
     rows = parts[0] if len(parts) == 1 else [b",".join(r) for r in zip(*parts, strict=True)]
     if special.any():
@@ -445,27 +423,75 @@ def format_rows(batch: Batch, schema: Schema, *, compiled: bool = False) -> byte
     return b"\n".join(rows) + b"\n"
 
 
-def _merge_compiled(
-    texts: list[bytes], n: int, special: np.ndarray, batch: Batch, schema: Schema
-) -> bytes:
-    from imupipe.algorithm.dcm import jit_kernel
+class RowBlock:
+    """One batch's cells, gathered on the calling thread into arrays the kernel owns, so
+    that :meth:`render` may run later on another thread (it holds no reference to the
+    batch and releases the GIL while it formats)."""
 
-    text = np.frombuffer(b"".join(texts), np.uint8)
-    starts = np.cumsum([0] + [len(t) for t in texts[:-1]], dtype=np.int64)
-    # the "]" closing each row: n per block, then the block's own closing "]"
-    closes = np.flatnonzero(text == 93).reshape(len(texts), n + 1)[:, :n]
-    out = np.empty(len(text), np.uint8)  # JSON spends at least as many bytes per row
-    ends = jit_kernel(_merge_json_rows)(text, starts, np.ascontiguousarray(closes), n, out)
-    if not special.any():
-        return out[: ends[n]].tobytes()
-    pieces: list[bytes] = []
-    done = 0
-    for i in np.flatnonzero(special).tolist():
-        pieces.append(out[ends[done] : ends[i]].tobytes())
-        pieces.append(_slow_row(batch, schema, i).encode() + b"\n")
-        done = i + 1
-    pieces.append(out[ends[done] : ends[n]].tobytes())
-    return b"".join(pieces)
+    def __init__(self, batch: Batch, schema: Schema):
+        n = len(batch)
+        ints: list[np.ndarray] = []
+        floats: list[np.ndarray] = []
+        plan: list[int] = []
+        masks: list[np.ndarray] = []
+        any_mask = False
+        for f in schema.fields:
+            col = batch.columns[f.name].reshape(n, -1)
+            width = col.shape[1]
+            if f.dtype.kind in "iu":
+                plan += [-1 - (len(ints) + k) for k in range(width)]
+                ints += [col[:, k] for k in range(width)]
+            else:
+                plan += [len(floats) + k for k in range(width)]
+                floats += [col[:, k] for k in range(width)]
+            mask = batch.present.get(f.name)
+            any_mask |= mask is not None
+            masks += [np.ones(n, bool) if mask is None else mask] * width
+        self.t_ns = np.array(batch.t_ns, dtype=np.int64)
+        self.ints = np.empty((n, len(ints)), np.int64)
+        for k, c in enumerate(ints):
+            self.ints[:, k] = c
+        self.floats = np.empty((n, len(floats)), np.float64)
+        for k, c in enumerate(floats):
+            self.floats[:, k] = c
+        self.plan = np.array(plan, np.int64)
+        self.present = (
+            np.stack(masks, axis=1).astype(np.uint8)
+            if any_mask
+            else np.zeros((0, len(plan)), np.uint8)
+        )
+
+    @staticmethod
+    def supports(schema: Schema) -> bool:
+        """False for uint64 fields (the kernel prints int64)."""
+        return all(f.dtype != np.uint64 for f in schema.fields)
+
+    def render(self) -> memoryview:
+        """The CSV lines (a view of a new buffer)."""
+        from imupipe.algorithm.dcm import jit_kernel
+        from imupipe.formats import csv_kernels as k
+
+        n, cells = len(self.t_ns), len(self.plan)
+        out = np.empty(n * (k.MAX_INT_CHARS + 1 + cells * (k.MAX_FLOAT_CHARS + 1)), np.uint8)
+        inv, pow5 = _ryu_tables()
+        size = jit_kernel(k.format_rows_kernel)(
+            self.t_ns,
+            self.ints,
+            self.floats.view(np.uint64),
+            self.plan,
+            self.present,
+            inv,
+            pow5,
+            out,
+        )
+        return memoryview(out)[:size]
+
+
+@functools.cache
+def _ryu_tables() -> tuple[np.ndarray, np.ndarray]:
+    from imupipe.formats.csv_kernels import ryu_tables
+
+    return ryu_tables()
 
 
 def _slow_row(batch: Batch, schema: Schema, i: int) -> str:

@@ -7,7 +7,7 @@ import os
 import queue
 import tempfile
 import threading
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Literal
 
@@ -20,6 +20,7 @@ from imupipe.formats.csv_codec import (
     ChunkParser,
     CsvLayout,
     FieldColumns,
+    RowBlock,
     format_rows,
     header_line,
     iter_blocks,
@@ -300,10 +301,12 @@ class AtomicFile:
     """Write to a temporary file beside ``path``; rename it into place on commit.
 
     :meth:`write` hands the bytes to a writer thread (the system call releases the GIL,
-    so writing overlaps the next batch's work); at most a few chunks wait in its queue,
-    so memory stays bounded. An error of the thread is raised by the next
-    :meth:`write` or by :meth:`commit`. ``handle`` may be written to directly instead,
-    but not both: the first :meth:`write` owns the file from then on."""
+    so writing overlaps the next batch's work), or a function that makes them, which the
+    thread calls (a compiled formatter that releases the GIL then runs beside the
+    pipeline); at most a few chunks wait in its queue, so memory stays bounded. An error
+    of the thread is raised by the next :meth:`write` or by :meth:`commit`. ``handle``
+    may be written to directly instead, but not both: the first :meth:`write` owns the
+    file from then on."""
 
     QUEUE_CHUNKS = 4
 
@@ -317,7 +320,7 @@ class AtomicFile:
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
 
-    def write(self, data: bytes) -> None:
+    def write(self, data: bytes | Callable[[], bytes | memoryview]) -> None:
         if self._error is not None:
             raise self._error
         if self._thread is None:
@@ -334,7 +337,7 @@ class AtomicFile:
         while (data := self._queue.get()) is not None:
             if self._error is None:
                 try:
-                    self.handle.write(data)
+                    self.handle.write(data() if callable(data) else data)
                 except BaseException as exc:  # reported by the next write() or commit()
                     self._error = exc
 
@@ -402,8 +405,10 @@ class CsvSink(Sink):
     def write(self, batch: Batch, input_id: str) -> None:
         assert self._out is not None
         self.rows += len(batch)
-        compiled = auto_backend(seen=self.rows) == "numba"
-        self._out.write(format_rows(batch, self.schema_out, compiled=compiled))
+        if auto_backend(seen=self.rows) == "numba" and RowBlock.supports(self.schema_out):
+            self._out.write(RowBlock(batch, self.schema_out).render)  # on the writer thread
+        else:
+            self._out.write(format_rows(batch, self.schema_out))
 
     def close(self) -> None:
         if self._out is not None:

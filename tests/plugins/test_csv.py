@@ -260,3 +260,44 @@ def test_gzip_compressed_csv_reads_like_the_plain_file(tmp_path):
     (tmp_path / "raw.csv.gz").write_bytes(gzip.compress(plain))
     out = passthrough(tmp_path, "raw.csv.gz", "back.csv", batch_size=500)
     assert out.read_bytes() == plain
+
+
+@pytest.mark.parametrize("backend", ["numba", "python"])
+def test_sink_writes_the_same_bytes_with_either_formatter(tmp_path, monkeypatch, backend):
+    """Long streams format with the compiled kernel on the writer thread, short ones with
+    orjson: the file is the same either way (and the same as its canonical input)."""
+    pytest.importorskip("numba")
+    import imupipe.plugins.csvfile as csvfile
+
+    monkeypatch.setattr(csvfile, "auto_backend", lambda *a, **k: backend)
+    rng = np.random.default_rng(3)
+    n = 5000
+    floats = rng.standard_normal((n, 3)) * 10.0 ** rng.integers(-8, 20, (n, 3))
+    floats[::97] = np.nan
+    floats[::89, 1] = -np.inf
+    present = rng.random(n) > 0.05
+    batch = Batch(
+        np.arange(n, dtype=np.int64) * 20_000_000,
+        {"gyro": floats, "temp": rng.integers(-(2**40), 2**40, n)},
+        {"gyro": present},
+    )
+    schema = Schema((Field("gyro", (3,), "rad/s"), Field("temp", (), "lsb", np.dtype(np.int64))))
+    src = tmp_path / "in.csv"
+    src.write_bytes(header_line(schema).encode() + format_rows(batch, schema))
+    out = passthrough(tmp_path, "in.csv", batch_size=333)
+    assert out.read_bytes() == src.read_bytes()
+
+
+def test_a_formatting_error_on_the_writer_thread_reaches_commit(tmp_path):
+    from imupipe.plugins.csvfile import AtomicFile
+
+    def broken():
+        raise ValueError("cannot format")
+
+    out = AtomicFile(tmp_path / "o.csv")
+    out.write(b"header\n")
+    out.write(broken)
+    with pytest.raises(ValueError, match="cannot format"):
+        out.commit()
+    assert not (tmp_path / "o.csv").exists()
+    assert not list(tmp_path.glob(".*.part"))
