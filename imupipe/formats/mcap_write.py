@@ -32,15 +32,25 @@ Durability and atomic output:
   file itself (so the byte stream may be torn) is the file left as ``<path>.part``
   without summary. :meth:`abort` also leaves ``<path>.part`` (``keep=False``
   deletes it).
+
+Threads. With ``background=True`` (the default) a closed chunk is compressed, checked
+(CRC) and written on one background thread, in order with every other record: zstd,
+lz4 and zlib release the GIL, so on a second core the compression runs beside the
+caller's next batch. At most :attr:`McapLogWriter.MAX_PENDING_CHUNKS` chunks wait, so
+memory stays bounded; an error on that thread is raised by the next write or by
+:meth:`close`; :meth:`flush` returns once everything is on its way to the disk.
 """
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import os
 import struct
 import time
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -139,6 +149,7 @@ class McapLogWriter:
         flush_interval_s: close the current chunk and flush the file at the first write
             after this many seconds (``None``: only when a chunk is full).
         fsync: ``os.fsync`` after each flush (survives power loss, costs latency).
+        background: compress and write chunks on a background thread (see Threads).
         overwrite: replace an existing ``path`` (and a stale ``<path>.part``).
         library: the header's library string.
     """
@@ -155,6 +166,7 @@ class McapLogWriter:
         overwrite: bool = True,
         library: str = LIBRARY,
         profile: str = "ros2",
+        background: bool = True,
     ) -> None:
         self.path = Path(path)
         self.temp_path = self.path.with_name(self.path.name + ".part")
@@ -167,6 +179,10 @@ class McapLogWriter:
         self.overwrite = overwrite
         self.library = library
         self.profile = profile
+        self.background = background
+        self._pool: ThreadPoolExecutor | None = None
+        self._jobs: collections.deque[Future] = collections.deque()
+        self._failed: BaseException | None = None
 
         self._f: BinaryIO | None = None
         self._closed = False
@@ -176,7 +192,8 @@ class McapLogWriter:
         self._channels: dict[int, Channel] = {}
         self._topic_channel: dict[str, int] = {}
         self._channel_seq: dict[int, int] = {}
-        self._chunk_indexes: list[ChunkIndex] = []
+        self._chunk_indexes: list[ChunkIndex] = []  # appended by the chunk writer
+        self._chunks_closed = 0
         self._metadata_indexes: list[MetadataIndex] = []
         # statistics of the messages in closed chunks
         self._counts: dict[int, int] = {}
@@ -205,6 +222,8 @@ class McapLogWriter:
                 if p.exists():
                     raise FileExistsError(f"{p} exists already")
         self._f = open(self.temp_path, "wb")  # noqa: SIM115 - closed in close()/abort()
+        if self.background:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"mcap {self.path.name}")
         b = RecordBuilder()
         Header(profile=self.profile, library=self.library).write(b)
         self._emit(MAGIC + b.end())
@@ -225,11 +244,16 @@ class McapLogWriter:
         if self._closed:
             return self.path
         self.open()
-        if self._torn:
+        try:
+            self._finish_chunk()
+            self._drain()
+            self._stop_pool()  # the summary is written here, needing the file's offsets
+            if self._torn:
+                raise OSError(f"{self.temp_path}: an earlier write failed; left without summary")
+            self._write_summary()
+        except BaseException:
             self.abort()
-            raise OSError(f"{self.temp_path}: an earlier write failed; left without summary")
-        self._finish_chunk()
-        self._write_summary()
+            raise
         assert self._f is not None
         self._f.flush()
         if self.fsync:
@@ -242,6 +266,9 @@ class McapLogWriter:
 
     def abort(self, *, keep: bool = True) -> None:
         """Stop without summary: keep ``<path>.part`` (all closed chunks) or delete it."""
+        with contextlib.suppress(BaseException):  # already failing: the file is what it is
+            self._drain()
+        self._stop_pool()
         if self._f is not None:
             try:
                 if not self._torn:
@@ -424,7 +451,7 @@ class McapLogWriter:
 
     def _snapshot(self) -> tuple:
         return (
-            len(self._chunk_indexes),
+            self._chunks_closed,
             list(self._blocks),
             self._pending,
             self._pending_msgs,
@@ -434,7 +461,7 @@ class McapLogWriter:
         )
 
     def _restore(self, snapshot: tuple) -> None:
-        if snapshot[0] != len(self._chunk_indexes):
+        if snapshot[0] != self._chunks_closed:
             # chunks were closed since: what is pending is a tail of the failed batch
             snapshot = (0, [], 0, 0, {}, 0, 0)
         (
@@ -504,17 +531,65 @@ class McapLogWriter:
             return
         self._finish_chunk()
         self._flush_stream()
+        self._drain()
 
     def _flush_stream(self) -> None:
+        self._submit(self._flush_file)
+        self._last_flush = time.monotonic()
+
+    def _flush_file(self) -> None:
         assert self._f is not None
         self._f.flush()
         if self.fsync:
             os.fsync(self._f.fileno())
-        self._last_flush = time.monotonic()
+
+    # ----------------------------------------------------------- background jobs
+
+    #: chunks that may wait for the background thread before a write blocks
+    MAX_PENDING_CHUNKS = 4
+
+    def _submit(self, job: Callable[..., None], *args: Any) -> None:
+        """Run ``job`` now, or queue it behind the earlier ones on the background thread."""
+        if self._pool is None:
+            job(*args)
+            return
+        while self._jobs and self._jobs[0].done():
+            self._jobs.popleft().result()  # raises the thread's error here
+        self._jobs.append(self._pool.submit(self._run_job, job, args))
+        while len(self._jobs) > self.MAX_PENDING_CHUNKS:
+            self._jobs.popleft().result()
+
+    def _run_job(self, job: Callable[..., None], args: tuple) -> None:
+        if self._failed is not None:
+            return  # nothing is written after a failed write (the stream may be torn)
+        try:
+            job(*args)
+        except BaseException as exc:
+            self._failed = exc
+            raise
+
+    def _drain(self) -> None:
+        """Wait for every queued job; raise the first error."""
+        error: BaseException | None = None
+        while self._jobs:
+            try:
+                self._jobs.popleft().result()
+            except BaseException as exc:
+                error = error or exc
+        if error is not None:
+            raise error
+
+    def _stop_pool(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     # ------------------------------------------------------------------- internals
 
     def _emit(self, data: bytes) -> None:
+        self._submit(self._write_raw, data)
+
+    def _write_raw(self, data: bytes) -> None:
         assert self._f is not None
         self._torn = True  # stays set if the write is interrupted
         self._f.write(data)
@@ -526,10 +601,28 @@ class McapLogWriter:
         self._emit(rec)
 
     def _finish_chunk(self) -> None:
+        """Close the pending chunk: account for it here, compress and write it in order
+        (on the background thread when there is one)."""
         if self._pending_msgs == 0:
             return
         assert self._f is not None
-        data = b"".join(self._blocks)
+        for cid, pieces in self._index.items():
+            self._counts[cid] += sum(len(p[0]) for p in pieces)
+        self._message_count += self._pending_msgs
+        lo, hi = self._chunk_t_min, self._chunk_t_max
+        self._t_min = lo if self._t_min is None else min(self._t_min, lo)
+        self._t_max = hi if self._t_max is None else max(self._t_max, hi)
+        self._chunks_closed += 1
+        job = (self._blocks, self._index, lo, hi)
+        self._blocks = []
+        self._pending = 0
+        self._pending_msgs = 0
+        self._index = {}
+        self._submit(self._write_chunk, *job)
+
+    def _write_chunk(self, blocks: list[bytes], index: dict, t_min: int, t_max: int) -> None:
+        assert self._f is not None
+        data = b"".join(blocks)
         crc = zlib.crc32(data)
         comp = self._compress(data) if self._compress else data
         cname = self.compression.encode()
@@ -537,8 +630,8 @@ class McapLogWriter:
             "<BQQQQI",
             Opcode.CHUNK,
             8 + 8 + 8 + 4 + 4 + len(cname) + 8 + len(comp),
-            self._chunk_t_min,
-            self._chunk_t_max,
+            t_min,
+            t_max,
             len(data),
             crc,
         ) + struct.pack(f"<I{len(cname)}sQ", len(cname), cname, len(comp))
@@ -548,7 +641,7 @@ class McapLogWriter:
         chunk_start = self._f.tell()
         chunk_len = len(head) + len(comp)
         pos = chunk_start + chunk_len
-        for cid, pieces in self._index.items():
+        for cid, pieces in index.items():
             t = np.concatenate([p[0] for p in pieces]).astype(np.uint64)
             o = np.concatenate([p[1] for p in pieces]).astype(np.uint64)
             order = np.argsort(t, kind="stable")
@@ -565,8 +658,8 @@ class McapLogWriter:
         self._f.write(b"".join([head, comp, *idx_parts]))
         self._chunk_indexes.append(
             ChunkIndex(
-                message_start_time=self._chunk_t_min,
-                message_end_time=self._chunk_t_max,
+                message_start_time=t_min,
+                message_end_time=t_max,
                 chunk_start_offset=chunk_start,
                 chunk_length=chunk_len,
                 message_index_offsets=idx_offsets,
@@ -576,16 +669,6 @@ class McapLogWriter:
                 uncompressed_size=len(data),
             )
         )
-        for cid, pieces in self._index.items():
-            self._counts[cid] += sum(len(p[0]) for p in pieces)
-        self._message_count += self._pending_msgs
-        lo, hi = self._chunk_t_min, self._chunk_t_max
-        self._t_min = lo if self._t_min is None else min(self._t_min, lo)
-        self._t_max = hi if self._t_max is None else max(self._t_max, hi)
-        self._blocks = []
-        self._pending = 0
-        self._pending_msgs = 0
-        self._index = {}
         self._torn = False
 
     def _write_summary(self) -> None:

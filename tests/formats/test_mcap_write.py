@@ -345,3 +345,33 @@ def test_validation_errors(tmp_path):
         w.add_channel("/imu/temperature")
         with pytest.raises(ValueError, match="already has type"):
             w.add_channel("/imu/temperature", "sensor_msgs/msg/Imu")
+
+
+def test_background_thread_writes_the_same_bytes(tmp_path, streams):
+    """Chunks compressed on the background thread land in order: the file is the same
+    byte for byte as one written on the caller's thread."""
+    a = write_all(tmp_path / "bg.mcap", streams, chunk_size=16 * 1024, flush_interval_s=None)
+    b = write_all(
+        tmp_path / "fg.mcap", streams, chunk_size=16 * 1024, flush_interval_s=None,
+        background=False,
+    )  # fmt: skip
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_an_error_on_the_background_thread_reaches_the_caller(tmp_path, streams):
+    t, phys, units, _ = streams
+    w = McapLogWriter(tmp_path / "x.mcap", chunk_size=4096)
+
+    def broken(data):
+        raise OSError("disk full")
+
+    w._compress = broken
+    with pytest.raises(OSError, match="disk full"):
+        for i in range(0, N, 100):
+            w.write_fields(
+                "/imu/data", t[i : i + 100], {k: v[i : i + 100] for k, v in phys.items()}, units
+            )
+        w.close()
+    w.abort()
+    assert not (tmp_path / "x.mcap").exists()  # never renamed into place
+    assert (tmp_path / "x.mcap.part").exists()
