@@ -183,7 +183,11 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def w_graph(graph: str, batch_size: int = 4096) -> dict:
+def w_graph(graph: str, batch_size: int = 4096, one_core: bool = False) -> dict:
+    """The graph through the real build/run path; ``one_core``: pinned to one CPU, so that
+    the sinks' writer threads cannot use a second core."""
+    if one_core:
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     from imupipe.pipeline.build import build_graph
     from imupipe.pipeline.executor import run_graph
     from imupipe.pipeline.graph import load_graph
@@ -484,10 +488,12 @@ def main(argv: list[str] | None = None) -> int:
         dst = out / f"orientation-{n}.csv"
         graph = str(thesis_graph(out, "csv", raw[n], dst))
         repeat = 3 if n <= 1_000_000 else 1
-        runs: dict[str, list[dict]] = {"csv": [], "old": [], "base": []}
+        runs: dict[str, list[dict]] = {"csv": [], "old": [], "base": [], "one": []}
         for _ in range(repeat):
             # interleaved with the baseline, so that both see the same machine
             runs["csv"].append(b.run("graph", graph=graph))
+            if n == min(sizes) and hasattr(os, "sched_setaffinity"):
+                runs["one"].append(b.run("graph", graph=graph, one_core=True))
             if args.compare_to:
                 old = {"PYTHONPATH": str(args.compare_to.resolve())}
                 runs["old"].append(b.run("graph", env=old, graph=graph))
@@ -495,6 +501,8 @@ def main(argv: list[str] | None = None) -> int:
                 runs["base"].append(b.run("baseline", csv=str(src_base), n=sub_base,
                                           out=str(out / "baseline.out.csv")))  # fmt: skip
         results[f"csv_{n}"] = fastest(runs["csv"])
+        if runs["one"]:
+            results[f"one_core_{n}"] = fastest(runs["one"])
         if args.compare_to:
             results[f"old_csv_{n}"] = fastest(runs["old"])
         results["baseline"] = fastest([results["baseline"], *runs["base"]])
@@ -538,6 +546,10 @@ def main(argv: list[str] | None = None) -> int:
     for n in sizes:
         r = results.get(f"csv_{n}")
         add("thesis graph CSV -> CSV", r, f"{fmt_ratio(rate(r), base)} per-sample Python")
+    for n in sizes:
+        if f"one_core_{n}" in results:
+            r = results[f"one_core_{n}"]
+            add("  same, pinned to one core", r, f"{fmt_ratio(rate(r), base)} per-sample Python")
     for n in sizes:
         if f"old_csv_{n}" in results:
             r = results[f"old_csv_{n}"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -284,8 +286,21 @@ def test_sink_writes_the_same_bytes_with_either_formatter(tmp_path, monkeypatch,
     schema = Schema((Field("gyro", (3,), "rad/s"), Field("temp", (), "lsb", np.dtype(np.int64))))
     src = tmp_path / "in.csv"
     src.write_bytes(header_line(schema).encode() + format_rows(batch, schema))
+    threads = []
+    render = csvfile.RowBlock.render
+
+    def spy(self):
+        threads.append(threading.current_thread())
+        return render(self)
+
+    monkeypatch.setattr(csvfile.RowBlock, "render", spy)
     out = passthrough(tmp_path, "in.csv", batch_size=333)
     assert out.read_bytes() == src.read_bytes()
+    if backend == "numba":  # formatted by the kernel, on the writer thread
+        assert len(threads) == -(-n // 333)
+        assert threading.main_thread() not in threads
+    else:
+        assert threads == []
 
 
 def test_a_formatting_error_on_the_writer_thread_reaches_commit(tmp_path):
