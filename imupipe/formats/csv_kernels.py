@@ -136,16 +136,25 @@ def _shortest(bits, inv, pow5):
     mm_shift = _U1 if (mantissa != _U0 or exponent <= 1) else _U0
     vm_trailing_zeros = False
     vr_trailing_zeros = False
+    # the step's interval [vm, vp] around vr, scaled by a power of 10 (10^-e10)
     if e2 >= 0:
         q = ((e2 * 78913) >> 18) - (1 if e2 > 3 else 0)
         e10 = q
-        k = _POW5_INV_BITCOUNT + _pow5bits(q) - 1
-        i = -e2 + q + k
+        shift = -e2 + q + _POW5_INV_BITCOUNT + _pow5bits(q) - 1
         lo = inv[q, 0]
         hi = inv[q, 1]
-        vr = _mul_shift64(_U4 * m2, lo, hi, i)
-        vp = _mul_shift64(_U4 * m2 + _U2, lo, hi, i)
-        vm = _mul_shift64(_U4 * m2 - _U1 - mm_shift, lo, hi, i)
+    else:
+        q = ((-e2 * 732923) >> 20) - (1 if -e2 > 1 else 0)
+        e10 = q + e2
+        i = -e2 - q
+        shift = q - (_pow5bits(i) - _POW5_BITCOUNT)
+        lo = pow5[i, 0]
+        hi = pow5[i, 1]
+    vr = _mul_shift64(mv, lo, hi, shift)
+    vp = _mul_shift64(mv + _U2, lo, hi, shift)
+    vm = _mul_shift64(mv - _U1 - mm_shift, lo, hi, shift)
+    # are the dropped digits all zero? (only then can ties and bounds be exact)
+    if e2 >= 0:
         if q <= 21:
             if mv % _U5 == _U0:
                 vr_trailing_zeros = _pow5_factor(mv) >= q
@@ -153,25 +162,14 @@ def _shortest(bits, inv, pow5):
                 vm_trailing_zeros = _pow5_factor(mv - _U1 - mm_shift) >= q
             elif _pow5_factor(mv + _U2) >= q:
                 vp -= _U1
-    else:
-        q = ((-e2 * 732923) >> 20) - (1 if -e2 > 1 else 0)
-        e10 = q + e2
-        i = -e2 - q
-        k = _pow5bits(i) - _POW5_BITCOUNT
-        j = q - k
-        lo = pow5[i, 0]
-        hi = pow5[i, 1]
-        vr = _mul_shift64(_U4 * m2, lo, hi, j)
-        vp = _mul_shift64(_U4 * m2 + _U2, lo, hi, j)
-        vm = _mul_shift64(_U4 * m2 - _U1 - mm_shift, lo, hi, j)
-        if q <= 1:
-            vr_trailing_zeros = True
-            if even:
-                vm_trailing_zeros = mm_shift == _U1
-            else:
-                vp -= _U1
-        elif q < 63:
-            vr_trailing_zeros = (mv & ((_U1 << np.uint64(q)) - _U1)) == _U0
+    elif q <= 1:
+        vr_trailing_zeros = True
+        if even:
+            vm_trailing_zeros = mm_shift == _U1
+        else:
+            vp -= _U1
+    elif q < 63:
+        vr_trailing_zeros = (mv & ((_U1 << np.uint64(q)) - _U1)) == _U0
 
     removed = 0
     last_removed = _U0
