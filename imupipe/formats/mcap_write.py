@@ -50,6 +50,7 @@ import struct
 import time
 import zlib
 from collections.abc import Callable, Mapping
+from concurrent import futures
 from concurrent.futures import Future, ThreadPoolExecutor
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -234,6 +235,9 @@ class McapLogWriter:
         return self.open()
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        # Let the background thread finish what it was given: only then does _torn say
+        # whether a write was interrupted (an interrupt of this thread cannot tear those).
+        futures.wait(self._jobs)
         if exc_type is None or not self._torn:
             self.close()
         else:
