@@ -262,13 +262,14 @@ def typer_series() -> str:
     return ".".join(importlib.metadata.version("typer").split(".")[:2])
 
 
-def command_helps() -> list[tuple[str, str]]:
-    """(command path, plain-text help) of every command of the Typer app, depth first."""
+def commands() -> list[tuple[str, Any, Any]]:
+    """(command path, click context, click command) of every visible command of the
+    Typer app, depth first."""
     import typer
 
     from imupipe.cli.app import app
 
-    out: list[tuple[str, str]] = []
+    out: list[tuple[str, Any, Any]] = []
 
     def walk(cmd: Any, parent: Any, name: str) -> None:
         cmd.rich_markup_mode = None  # plain click formatting, no terminal styling
@@ -278,7 +279,7 @@ def command_helps() -> list[tuple[str, str]]:
             "max_content_width": CLI_WIDTH,
         }
         ctx = typer.Context(cmd, info_name=name, parent=parent, **settings)
-        out.append((ctx.command_path, cmd.get_help(ctx)))
+        out.append((ctx.command_path, ctx, cmd))
         if hasattr(cmd, "list_commands"):
             for sub in cmd.list_commands(ctx):
                 child = cmd.get_command(ctx, sub)
@@ -287,6 +288,11 @@ def command_helps() -> list[tuple[str, str]]:
 
     walk(typer.main.get_command(app), None, "imupipe")
     return out
+
+
+def command_helps() -> list[tuple[str, str]]:
+    """(command path, plain-text help) of every command of the Typer app, depth first."""
+    return [(path, cmd.get_help(ctx)) for path, ctx, cmd in commands()]
 
 
 def render_cli_reference() -> str:

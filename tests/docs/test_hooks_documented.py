@@ -58,13 +58,48 @@ def test_generated_page_is_up_to_date(name):
     if name == "reference/cli.md":
         recorded = re.search(r"help formatted by typer (\S+) -->", path.read_text())
         if recorded and recorded.group(1) != gen.typer_series():
-            pytest.skip(
-                f"docs/{name} was generated with typer {recorded.group(1)}, this is "
-                f"typer {gen.typer_series()}: help layouts differ"
-            )
+            # Another Typer lays the same help out differently (metavars, wrapping), so
+            # byte equality cannot hold here: check what the page says instead.
+            assert_cli_page_covers_the_app(path.read_text(encoding="utf-8"))
+            return
     assert path.read_text(encoding="utf-8") == expected, (
         f"docs/{name} is stale: run python docs/gen_reference.py and commit the result"
     )
+
+
+def squash(text: str) -> str:
+    return " ".join(text.split())
+
+
+def assert_cli_page_covers_the_app(page: str) -> None:
+    """Every command, its description, and every parameter's flags and help text of the
+    installed app appear in ``page`` (whatever Typer's layout of them)."""
+    flat = squash(page)
+    missing = []
+    for path, _, cmd in gen.commands():
+        wanted = [f"## {path}", *(squash(par) for par in (cmd.help or "").split("\n\n"))]
+        for param in cmd.params:
+            if getattr(param, "hidden", False):
+                continue
+            if param.param_type_name == "option":  # an argument shows as its metavar
+                wanted += [*param.opts, *param.secondary_opts]
+            if getattr(param, "help", None):
+                wanted.append(squash(param.help))
+        missing += [f"{path}: {w!r}" for w in wanted if w not in flat and w not in page]
+    assert not missing, (
+        "docs/reference/cli.md does not say (run python docs/gen_reference.py):\n"
+        + "\n".join(missing)
+    )
+
+
+def test_cli_reference_has_every_command_option_and_help_text():
+    assert_cli_page_covers_the_app((REPO / "docs/reference/cli.md").read_text(encoding="utf-8"))
+
+
+def test_the_content_check_can_fail():
+    page = (REPO / "docs/reference/cli.md").read_text(encoding="utf-8")
+    with pytest.raises(AssertionError, match="--batch-size"):
+        assert_cli_page_covers_the_app(page.replace("--batch-size", "--batch"))
 
 
 def test_graph_reference_lists_every_builtin_plugin_and_parameter():
