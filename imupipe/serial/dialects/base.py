@@ -171,3 +171,30 @@ class Parser(ABC):
         t_host = np.broadcast_to(np.asarray(host_ns, dtype=np.int64), (n,)).copy()
         cols = {"t_host_ns": t_host, **columns}
         return SampleChunk(t_host.copy(), cols, present or {})
+
+
+class LineParser(Parser):
+    """A text dialect: input is cut into whole lines, which :meth:`_lines` parses; an
+    unterminated tail waits for the rest of its line (or for :meth:`finish`)."""
+
+    #: bytes without a newline after which the input is taken for another dialect
+    MAX_LINE = 1 << 16
+
+    @abstractmethod
+    def _lines(self, lines: list[bytes], host_ns: int) -> SampleChunk: ...
+
+    def feed(self, data: bytes, host_ns: int) -> SampleChunk:
+        self._buf += data
+        last = self._buf.rfind(b"\n")
+        if last < 0:
+            if len(self._buf) > self.MAX_LINE:  # no newline in 64 KiB: not this dialect
+                self.reset()
+            return self.empty()
+        lines = bytes(self._buf[: last + 1]).split(b"\n")[:-1]
+        del self._buf[: last + 1]
+        return self._lines(lines, host_ns)
+
+    def finish(self, host_ns: int = 0) -> SampleChunk:
+        out = self._lines([bytes(self._buf)], host_ns) if self._buf else self.empty()
+        self._buf.clear()
+        return out

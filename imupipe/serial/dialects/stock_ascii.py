@@ -37,7 +37,7 @@ from imupipe.serial.dialects.base import (
     F64,
     I64,
     ColumnSpec,
-    Parser,
+    LineParser,
     SampleChunk,
     masks_from_nan,
 )
@@ -73,7 +73,7 @@ _KNOWN = {
 }
 
 
-class StockAsciiParser(Parser):
+class StockAsciiParser(LineParser):
     name = "stock-ascii"
     default_baud = 38400
     columns = (
@@ -90,22 +90,6 @@ class StockAsciiParser(Parser):
     def __init__(self) -> None:
         super().__init__()
         self.metadata["firmware_version"] = None
-
-    def feed(self, data: bytes, host_ns: int) -> SampleChunk:
-        self._buf += data
-        last = self._buf.rfind(b"\n")
-        if last < 0:
-            if len(self._buf) > 1 << 16:  # no newline in 64 KiB: not this dialect
-                self.reset()
-            return self.empty()
-        lines = bytes(self._buf[: last + 1]).split(b"\n")[:-1]
-        del self._buf[: last + 1]
-        return self._lines(lines, host_ns)
-
-    def finish(self, host_ns: int = 0) -> SampleChunk:
-        rest = bytes(self._buf)
-        self._buf.clear()
-        return self._lines([rest], host_ns) if rest else self.empty()
 
     def _segment(self, seg: bytes) -> dict[str, float] | None:
         """``KEY:v,KEY:v...***`` (after ``!!!``) -> dict, or None when not a sample."""

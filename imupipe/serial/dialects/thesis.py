@@ -23,7 +23,7 @@ import re
 
 import numpy as np
 
-from imupipe.serial.dialects.base import F64, I64, ColumnSpec, Parser, SampleChunk
+from imupipe.serial.dialects.base import F64, I64, ColumnSpec, LineParser, SampleChunk
 
 _SPECIAL = {b"nan": float("nan"), b"inf": float("inf"), b"ovf": float("nan")}
 
@@ -33,7 +33,7 @@ def _num(decimals: int | None) -> bytes:
     return rb"(-?\d+\." + frac + rb"|nan|inf|ovf)"
 
 
-class ThesisParser(Parser):
+class ThesisParser(LineParser):
     name = "thesis"
     default_baud = 115200
     columns = (
@@ -124,20 +124,8 @@ class ThesisParser(Parser):
         self.stats.ignored_lines += 1
         self.stats.bytes_skipped += len(line) + 1
 
-    def feed(self, data: bytes, host_ns: int) -> SampleChunk:
-        self._buf += data
-        last = self._buf.rfind(b"\n")
-        if last < 0:
-            if len(self._buf) > 1 << 16:  # no newline in 64 KiB: not this dialect
-                self.reset()
-            return self.empty()
-        lines = bytes(self._buf[: last + 1]).split(b"\n")[:-1]
-        del self._buf[: last + 1]
-        return self._lines(lines, host_ns)
-
     def finish(self, host_ns: int = 0) -> SampleChunk:
-        out = self._lines([bytes(self._buf)], host_ns) if self._buf else self.empty()
-        self._buf.clear()
+        out = super().finish(host_ns)
         self._abandon()
         return out
 
