@@ -20,9 +20,12 @@ from imupipe.cli.convert import FORMATS, _check_format, detect_format
 from imupipe.errors import ConfigError, DataError
 from imupipe.formats.mcap_info import (
     GAP_FACTOR,
+    fmt_num,
     format_info_text,
+    gap_lines,
     is_imu_type,
     summarize_mcap,
+    text_table,
     topic_stats,
 )
 from imupipe.formats.mcap_read import McapError
@@ -142,21 +145,6 @@ def summarize_csv(path: Path) -> dict[str, Any]:
     }
 
 
-def _num(x: float | None, spec: str) -> str:
-    return "-" if x is None else format(x, spec)
-
-
-def _table(rows: list[list[str]], right: set[int]) -> list[str]:
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    return [
-        "  ".join(
-            c.rjust(w) if i in right else c.ljust(w)
-            for i, (c, w) in enumerate(zip(r, widths, strict=True))
-        ).rstrip()
-        for r in rows
-    ]
-
-
 def format_other_text(s: dict[str, Any], *, max_gaps_per_topic: int = 10) -> str:
     """The text report for bags and CSV (the same layout as MCAP's)."""
     names = {"bag": "ROS 1 bag", "ros2": "ROS 2 bag", "csv": "CSV (canonical imupipe)"}
@@ -192,29 +180,17 @@ def format_other_text(s: dict[str, Any], *, max_gaps_per_topic: int = 10) -> str
                     t["topic"],
                     (t["unit"] if is_csv else t["type"]) or "-",
                     str(t["count"]),
-                    _num(t["rate_hz"], ".2f"),
-                    _num(t["duration_s"], ".3f"),
+                    fmt_num(t["rate_hz"], ".2f"),
+                    fmt_num(t["duration_s"], ".3f"),
                     str(t["gap_count"]),
                 ]
             )
-        out.extend(_table(rows, right={2, 3, 4, 5}))
+        out.extend(text_table(rows, right={2, 3, 4, 5}))
     gap_topics = [t for t in s["topics"] if t["gaps"]]
     if is_csv:
         gap_topics = [{"topic": "t_ns", "gaps": s["gaps"], "gap_count": s["gap_count"]}]
         gap_topics = [g for g in gap_topics if g["gaps"]]
-    if gap_topics:
-        out.append("")
-        out.append(f"gaps (intervals longer than {s['gap_factor']:g}x the median period):")
-        t0 = s.get("start_ns") or 0
-        for t in gap_topics:
-            for g in t["gaps"][:max_gaps_per_topic]:
-                out.append(
-                    f"  {t['topic']}: {g['length_s']:.3f} s after "
-                    f"t+{(g['after_ns'] - t0) / 1e9:.3f} s ({g['after_ns']} ns)"
-                )
-            more = t["gap_count"] - min(len(t["gaps"]), max_gaps_per_topic)
-            if more > 0:
-                out.append(f"  {t['topic']}: ... and {more} more")
+    out += gap_lines(gap_topics, s, max_gaps_per_topic)
     if not is_csv:
         out.append("")
         if s["imu_topics"]:

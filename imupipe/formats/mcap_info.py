@@ -25,7 +25,16 @@ import numpy as np
 
 from imupipe.formats.mcap_read import Channel, Schema, scan_mcap
 
-__all__ = ["IMU_TYPES", "format_info_text", "is_imu_type", "summarize_mcap", "topic_stats"]
+__all__ = [
+    "IMU_TYPES",
+    "fmt_num",
+    "format_info_text",
+    "gap_lines",
+    "is_imu_type",
+    "summarize_mcap",
+    "text_table",
+    "topic_stats",
+]
 
 #: Message types that carry IMU data (ROS 2 names; ROS 1 spellings are accepted too).
 IMU_TYPES = frozenset(
@@ -240,11 +249,13 @@ def _fmt_size(n: int | None) -> str:
     return f"{n} B"
 
 
-def _fmt_num(x: float | None, spec: str) -> str:
+def fmt_num(x: float | None, spec: str) -> str:
+    """``x`` formatted with ``spec``, or ``-`` when unknown."""
     return "-" if x is None else format(x, spec)
 
 
-def _table(rows: list[list[str]], right: set[int]) -> list[str]:
+def text_table(rows: list[list[str]], right: set[int]) -> list[str]:
+    """Lines of a plain-text table: columns padded, those in ``right`` right-aligned."""
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = []
     for r in rows:
@@ -254,6 +265,27 @@ def _table(rows: list[list[str]], right: set[int]) -> list[str]:
         ]
         lines.append("  ".join(cells).rstrip())
     return lines
+
+
+def gap_lines(
+    gap_topics: list[dict[str, Any]], s: dict[str, Any], max_gaps_per_topic: int
+) -> list[str]:
+    """The report's gap section for the topics (or fields) that have gaps."""
+    if not gap_topics:
+        return []
+    factor = s.get("gap_factor", GAP_FACTOR)
+    out = ["", f"gaps (intervals longer than {factor:g}x the topic's median period):"]
+    t0 = s.get("start_ns") or 0
+    for t in gap_topics:
+        for g in t["gaps"][:max_gaps_per_topic]:
+            out.append(
+                f"  {t['topic']}: {g['length_s']:.3f} s after "
+                f"t+{(g['after_ns'] - t0) / 1e9:.3f} s ({g['after_ns']} ns)"
+            )
+        more = t.get("gap_count", len(t["gaps"])) - min(len(t["gaps"]), max_gaps_per_topic)
+        if more > 0:
+            out.append(f"  {t['topic']}: ... and {more} more")
+    return out
 
 
 def format_info_text(summary: dict[str, Any], *, max_gaps_per_topic: int = 10) -> str:
@@ -304,28 +336,14 @@ def format_info_text(summary: dict[str, Any], *, max_gaps_per_topic: int = 10) -
                     t["type"] or "-",
                     t["encoding"] or "-",
                     str(t["count"]),
-                    _fmt_num(t["rate_hz"], ".2f"),
-                    _fmt_num(t["duration_s"], ".3f"),
+                    fmt_num(t["rate_hz"], ".2f"),
+                    fmt_num(t["duration_s"], ".3f"),
                     str(t.get("gap_count", len(t["gaps"]))),
                 ]
             )
-        out.extend(_table(rows, right={3, 4, 5, 6}))
+        out.extend(text_table(rows, right={3, 4, 5, 6}))
 
-    gap_topics = [t for t in s["topics"] if t["gaps"]]
-    if gap_topics:
-        out.append("")
-        factor = s.get("gap_factor", GAP_FACTOR)
-        out.append(f"gaps (intervals longer than {factor:g}x the topic's median period):")
-        t0 = s.get("start_ns") or 0
-        for t in gap_topics:
-            for g in t["gaps"][:max_gaps_per_topic]:
-                out.append(
-                    f"  {t['topic']}: {g['length_s']:.3f} s after "
-                    f"t+{(g['after_ns'] - t0) / 1e9:.3f} s ({g['after_ns']} ns)"
-                )
-            more = t.get("gap_count", len(t["gaps"])) - min(len(t["gaps"]), max_gaps_per_topic)
-            if more > 0:
-                out.append(f"  {t['topic']}: ... and {more} more")
+    out += gap_lines([t for t in s["topics"] if t["gaps"]], s, max_gaps_per_topic)
 
     out.append("")
     if s["imu_topics"]:
