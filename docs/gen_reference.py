@@ -263,31 +263,14 @@ def typer_series() -> str:
 
 
 def commands() -> list[tuple[str, Any, Any]]:
-    """(command path, click context, click command) of every visible command of the
-    Typer app, depth first."""
-    import typer
+    """(command path, click context, click command) of every visible command, laid out
+    for the reference page: plain click formatting (no terminal styling), CLI_WIDTH."""
+    from imupipe.cli.app import command_tree
 
-    from imupipe.cli.app import app
-
-    out: list[tuple[str, Any, Any]] = []
-
-    def walk(cmd: Any, parent: Any, name: str) -> None:
-        cmd.rich_markup_mode = None  # plain click formatting, no terminal styling
-        settings = {  # e.g. help_option_names, as the real command line has them
-            **(getattr(cmd, "context_settings", None) or {}),
-            "terminal_width": CLI_WIDTH,
-            "max_content_width": CLI_WIDTH,
-        }
-        ctx = typer.Context(cmd, info_name=name, parent=parent, **settings)
-        out.append((ctx.command_path, ctx, cmd))
-        if hasattr(cmd, "list_commands"):
-            for sub in cmd.list_commands(ctx):
-                child = cmd.get_command(ctx, sub)
-                if child is not None and not getattr(child, "hidden", False):
-                    walk(child, ctx, sub)
-
-    walk(typer.main.get_command(app), None, "imupipe")
-    return out
+    tree = command_tree(width=CLI_WIDTH)
+    for _, _, cmd in tree:
+        cmd.rich_markup_mode = None
+    return tree
 
 
 def command_helps() -> list[tuple[str, str]]:

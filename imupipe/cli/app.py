@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -57,6 +57,28 @@ app.add_typer(plugins.app, name="plugins")
 app.command("record")(record.record)
 app.command("emulate")(emulate.emulate)
 app.command("evaluate")(evaluate.evaluate)
+
+
+def command_tree(width: int | None = None) -> list[tuple[str, Any, Any]]:
+    """(command path, click context, click command) of every visible command, depth
+    first: for the generated CLI reference and the tests of every command's help.
+    ``width``: the terminal width the contexts format help for."""
+    out: list[tuple[str, Any, Any]] = []
+
+    def walk(cmd: Any, parent: Any, name: str) -> None:
+        settings = dict(getattr(cmd, "context_settings", None) or {})  # e.g. "-h"
+        if width is not None:
+            settings |= {"terminal_width": width, "max_content_width": width}
+        ctx = typer.Context(cmd, info_name=name, parent=parent, **settings)
+        out.append((ctx.command_path, ctx, cmd))
+        if hasattr(cmd, "list_commands"):
+            for sub in cmd.list_commands(ctx):
+                child = cmd.get_command(ctx, sub)
+                if child is not None and not getattr(child, "hidden", False):
+                    walk(child, ctx, sub)
+
+    walk(typer.main.get_command(app), None, "imupipe")
+    return out
 
 
 def main() -> None:

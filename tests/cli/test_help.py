@@ -11,29 +11,11 @@ import sys
 from pathlib import Path
 
 import pytest
-import typer
 
-from imupipe.cli.app import app
+from imupipe.cli.app import command_tree
 
-
-def commands() -> list[tuple[str, object, object]]:
-    """(command path, click command, context) of every visible command, depth first."""
-    out = []
-
-    def walk(cmd, parent, name):
-        ctx = typer.Context(cmd, info_name=name, parent=parent)
-        out.append((ctx.command_path, cmd, ctx))
-        if hasattr(cmd, "list_commands"):
-            for sub in cmd.list_commands(ctx):
-                child = cmd.get_command(ctx, sub)
-                if child is not None and not getattr(child, "hidden", False):
-                    walk(child, ctx, sub)
-
-    walk(typer.main.get_command(app), None, "imupipe")
-    return out
-
-
-COMMANDS = commands()
+#: (path, click command, context), as the other tests here take them
+COMMANDS = [(path, cmd, ctx) for path, ctx, cmd in command_tree()]
 
 
 def plain_help(cmd, ctx) -> str:
