@@ -213,6 +213,17 @@ def _valid_vector(x: float, y: float, z: float) -> bool:
     return n2 > 0.0 and math.isfinite(n2)
 
 
+def _add_valid(total: list[float], x: float, y: float, z: float) -> bool:
+    """Add (x, y, z) to ``total`` (as the firmware: ``x + total[0]``, …) if it is a
+    usable vector; False if it was skipped."""
+    if not _valid_vector(x, y, z):
+        return False
+    total[0] = x + total[0]
+    total[1] = y + total[1]
+    total[2] = z + total[2]
+    return True
+
+
 def _normalise(v: Sequence[float]) -> list[float]:
     """Firmware ``Vector_Normalize``: ``v · (1/|v|)``, ``|v|² = (x² + y²) + z²``."""
     s = 1.0 / math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
@@ -340,21 +351,9 @@ class InitAccumulator:
         mlist = m[start:].tolist()
         for j, i in enumerate(range(start, n)):
             self.count += 1
-            ax, ay, az = alist[j]
-            if _valid_vector(ax, ay, az):
-                s = self.accel_sum
-                s[0] = ax + s[0]
-                s[1] = ay + s[1]
-                s[2] = az + s[2]
-            else:
+            if not _add_valid(self.accel_sum, *alist[j]):
                 self.skipped_accel += 1
-            mx, my, mz = mlist[j]
-            if _valid_vector(mx, my, mz):
-                s = self.mag_sum
-                s[0] = mx + s[0]
-                s[1] = my + s[1]
-                s[2] = mz + s[2]
-            else:
+            if not _add_valid(self.mag_sum, *mlist[j]):
                 self.skipped_mag += 1
             if self.count >= self.samples:
                 try:
