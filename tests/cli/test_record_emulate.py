@@ -112,6 +112,18 @@ def wait_sent_and_read(emu: PtyEmulator, k: int) -> None:
     time.sleep(0.3)  # let it parse (and pass on) what it read
 
 
+def interrupt_when_read(proc: subprocess.Popen, *sent: tuple[PtyEmulator, int]) -> str:
+    """Ctrl-C to ``proc`` once each emulator's first k records were sent and read; its
+    stderr (``proc`` is killed if it does not end in time)."""
+    try:
+        for emu, k in sent:
+            wait_sent_and_read(emu, k)
+        proc.send_signal(signal.SIGINT)
+        return proc.communicate(timeout=TIMEOUT)[1]
+    finally:
+        proc.kill()
+
+
 def first_line(proc: subprocess.Popen, timeout: float = TIMEOUT) -> str:
     fd = proc.stdout.fileno()
     ready, _, _ = select.select([fd], [], [], timeout)
@@ -225,12 +237,7 @@ def test_sigint_to_run_exits_130_with_everything_received(tmp_path):
         # latency 30 s: the reader holds the samples until the interrupt makes it stop
         write_graph(tmp_path, emu.path, latency=30, timeout="null")
         proc = popen("run", "g.yaml", cwd=tmp_path)
-        try:
-            wait_sent_and_read(emu, k)
-            proc.send_signal(signal.SIGINT)
-            _, stderr = proc.communicate(timeout=TIMEOUT)
-        finally:
-            proc.kill()
+        stderr = interrupt_when_read(proc, (emu, k))
     assert proc.returncode == 130, stderr
     assert "interrupted" in stderr and "Traceback" not in stderr
     assert_raw_rows(tmp_path / "out.csv", rec, np.arange(k))  # all of it, all valid
@@ -252,13 +259,7 @@ def test_sigint_stops_every_serial_source_of_a_graph(tmp_path):
             "        ob: {plugin: csv, inputs: [b], path: b.csv}}\n"
         )
         proc = popen("run", "g.yaml", cwd=tmp_path)
-        try:
-            wait_sent_and_read(a, ka)
-            wait_sent_and_read(b, kb)
-            proc.send_signal(signal.SIGINT)
-            _, stderr = proc.communicate(timeout=TIMEOUT)
-        finally:
-            proc.kill()
+        stderr = interrupt_when_read(proc, (a, ka), (b, kb))
     assert proc.returncode == 130, stderr
     assert_raw_rows(tmp_path / "a.csv", rec_a, np.arange(ka))
     assert_raw_rows(tmp_path / "b.csv", rec_b, np.arange(kb))
@@ -273,12 +274,7 @@ def test_sigint_to_record_exits_130_with_everything_received(tmp_path):
     k = 180
     with PtyEmulator(rec, "raw", speed=None, faults=Faults(pauses={k: 60.0})) as emu:
         proc = popen("record", emu.path, "rec.csv", "--timeout", "60", cwd=tmp_path)
-        try:
-            wait_sent_and_read(emu, k)
-            proc.send_signal(signal.SIGINT)
-            _, stderr = proc.communicate(timeout=TIMEOUT)
-        finally:
-            proc.kill()
+        stderr = interrupt_when_read(proc, (emu, k))
     assert proc.returncode == 130, stderr
     assert f"recorded {k} samples" in stderr and "frames_ok=180" in stderr
     assert_raw_rows(tmp_path / "rec.csv", rec, np.arange(k))
