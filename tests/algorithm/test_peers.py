@@ -11,6 +11,7 @@ import pytest
 
 from imupipe.algorithm import formula1
 from imupipe.evaluation import orientation_errors, quat_enu_to_dcm, read_broad_trial
+from tests.algorithm.rotations import dcm_from_angles, expm
 
 BROAD = Path(__file__).resolve().parents[1] / "data" / "broad"
 
@@ -24,30 +25,6 @@ needs_ahrs = pytest.mark.skipif(
 )
 
 
-def _rot(axis: str, deg: float) -> np.ndarray:
-    a = math.radians(deg)
-    c, s = math.cos(a), math.sin(a)
-    if axis == "x":
-        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-    if axis == "y":
-        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
-def dcm_from_angles(roll, pitch, yaw) -> np.ndarray:
-    """algorithm.md §3: DCM = Rx(roll)·Ry(pitch)·Rz(yaw); yaw = clockwise heading."""
-    return _rot("x", roll) @ _rot("y", pitch) @ _rot("z", yaw)
-
-
-def _expm(w) -> np.ndarray:
-    th = np.linalg.norm(w)
-    if th == 0:
-        return np.eye(3)
-    k = np.asarray(w) / th
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(th) * kx + (1 - math.cos(th)) * kx @ kx
-
-
 def synth(angles, *, rate_hz=100.0, seconds=20.0, omega=(0, 0, 0), dip=60.0, noise=1e-4,
           seed=0):  # fmt: skip
     """Known orientation ``angles`` (formula 1, degrees) turning at the constant body
@@ -57,7 +34,7 @@ def synth(angles, *, rate_hz=100.0, seconds=20.0, omega=(0, 0, 0), dip=60.0, noi
     t = np.round(np.arange(n) * 1e9 / rate_hz).astype(np.int64)
     r0 = dcm_from_angles(*angles).T
     w = np.asarray(omega, dtype=np.float64)
-    dcm = np.stack([(r0 @ _expm(w * x / 1e9)).T for x in t])
+    dcm = np.stack([(r0 @ expm(w * x / 1e9)).T for x in t])
     mw = np.array([math.cos(math.radians(dip)), 0.0, -math.sin(math.radians(dip))])
     accel = dcm @ np.array([0.0, 0.0, 9.81]) + rng.normal(0, noise * 9.81, (n, 3))
     mag = dcm @ mw * 45.0 + rng.normal(0, noise * 45, (n, 3))

@@ -26,6 +26,7 @@ from imupipe.algorithm.robust import (
     run_robust,
 )
 from imupipe.evaluation import orientation_errors, read_broad_trial
+from tests.algorithm.rotations import dcm_from_angles, expm
 
 BROAD = Path(__file__).resolve().parents[1] / "data" / "broad"
 SLOW = BROAD / "02_undisturbed_slow_rotation_B.60s"
@@ -33,30 +34,6 @@ FAST = BROAD / "07_undisturbed_fast_rotation_B.60s"
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def _rot(axis: str, deg: float) -> np.ndarray:
-    a = math.radians(deg)
-    c, s = math.cos(a), math.sin(a)
-    if axis == "x":
-        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-    if axis == "y":
-        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
-def dcm_from_angles(roll, pitch, yaw) -> np.ndarray:
-    """algorithm.md §3: DCM = Rx(roll)·Ry(pitch)·Rz(yaw)."""
-    return _rot("x", roll) @ _rot("y", pitch) @ _rot("z", yaw)
-
-
-def _expm(w) -> np.ndarray:
-    th = np.linalg.norm(w)
-    if th == 0:
-        return np.eye(3)
-    k = np.asarray(w) / th
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(th) * kx + (1 - math.cos(th)) * kx @ kx
 
 
 def synth(angles=(5.0, 10.0, 30.0), *, rate_hz=100.0, seconds=20.0, omega=(0, 0, 0),
@@ -69,7 +46,7 @@ def synth(angles=(5.0, 10.0, 30.0), *, rate_hz=100.0, seconds=20.0, omega=(0, 0,
     r0 = dcm_from_angles(*angles).T  # body -> world
     w = np.asarray(omega, dtype=np.float64)
     tm = np.clip(t / 1e9 - moving_from_s, 0.0, None)
-    dcm = np.stack([(r0 @ _expm(w * x)).T for x in tm])
+    dcm = np.stack([(r0 @ expm(w * x)).T for x in tm])
     up = np.array([0.0, 0.0, 1.0])
     mw = np.array([math.cos(math.radians(dip)), 0.0, -math.sin(math.radians(dip))])
     accel = dcm @ up * g + rng.normal(0, noise * g, (n, 3))
