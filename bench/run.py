@@ -128,26 +128,22 @@ def physical(n: int, seed: int = 1) -> dict[str, np.ndarray]:
 
 # ----------------------------------------------------------------- graphs
 
-STAGES = """
-stages:
-  scale: {plugin: scale, inputs: [imu], preset: arduimu_v3}
-  offset: {plugin: offset, inputs: [scale], preset: arduimu_v3}
-  axis_sign: {plugin: axis_sign, inputs: [offset], preset: arduimu_v3}
-  declination: {plugin: declination, inputs: [axis_sign], preset: arduimu_v3, apply_to: mag}
-  dcm_init: {plugin: dcm_init, inputs: [declination]}
-  propagate: {plugin: propagate, inputs: [dcm_init]}
-  angles: {plugin: angles, inputs: [propagate]}
-"""
+EXAMPLE = REPO / "examples" / "thesis_to_csv.yaml"
 
 
 def thesis_graph(folder: Path, fmt: str, src: Path, dst: Path) -> Path:
-    """examples/thesis_to_csv.yaml with ``fmt`` (csv or mcap) source and sink."""
+    """examples/thesis_to_csv.yaml itself, with a ``fmt`` (csv or mcap) source and sink
+    on ``src`` and ``dst``."""
+    from ruamel.yaml import YAML
+
+    yaml = YAML(typ="safe")  # no comments: they would describe the CSV example
+    graph = yaml.load(EXAMPLE.read_text(encoding="utf-8"))
+    graph["sources"]["imu"] = {"plugin": fmt, "path": str(src)}
+    graph["sinks"]["out"]["plugin"] = fmt
+    graph["sinks"]["out"]["path"] = str(dst)
     g = folder / f"thesis-{fmt}-{src.stem}.yaml"
-    g.write_text(
-        f"imupipe: 1\nsources:\n  imu: {{plugin: {fmt}, path: '{src}'}}\n{STAGES}"
-        f"sinks:\n  out: {{plugin: {fmt}, inputs: [angles], path: '{dst}', "
-        "fields: [dcm, angles, angles2]}\n"
-    )
+    with g.open("w", encoding="utf-8") as f:
+        yaml.dump(graph, f)
     return g
 
 

@@ -18,21 +18,21 @@ import pytest
 from tests.conftest import REPO
 
 RAW = REPO / "examples" / "data" / "synth-a.raw.csv"
-GRAPH = """\
-imupipe: 1
-sources:
-  imu: {plugin: csv, path: raw.csv}
-stages:
-  scale: {plugin: scale, inputs: [imu], preset: arduimu_v3}
-  offset: {plugin: offset, inputs: [scale], preset: arduimu_v3}
-  axis_sign: {plugin: axis_sign, inputs: [offset], preset: arduimu_v3}
-  declination: {plugin: declination, inputs: [axis_sign], preset: arduimu_v3, apply_to: mag}
-  dcm_init: {plugin: dcm_init, inputs: [declination]}
-  propagate: {plugin: propagate, inputs: [dcm_init]}
-  angles: {plugin: angles, inputs: [propagate]}
-sinks:
-  out: {plugin: csv, inputs: [angles], path: out.csv, fields: [dcm, angles, angles2]}
-"""
+EXAMPLE = REPO / "examples" / "thesis_to_csv.yaml"  # the thesis graph, CSV -> CSV
+
+
+def thesis_graph() -> str:
+    """The example graph reading raw.csv and writing out.csv (in the run's folder)."""
+    text = EXAMPLE.read_text(encoding="utf-8")
+    for old, new in (
+        ("data/synth-a.raw.csv", "raw.csv"),
+        ("out/synth-a.orientation.csv", "out.csv"),
+    ):
+        assert old in text, f"{EXAMPLE} no longer names {old}"
+        text = text.replace(old, new)
+    return text
+
+
 CHILD = """
 import json, sys
 from pathlib import Path
@@ -59,7 +59,7 @@ def write_recording(path, n: int) -> None:
 def peak_rss_kb(folder, n: int) -> int:
     folder.mkdir()
     write_recording(folder / "raw.csv", n)
-    (folder / "graph.yaml").write_text(GRAPH)
+    (folder / "graph.yaml").write_text(thesis_graph())
     proc = subprocess.run(
         [sys.executable, "-c", CHILD, str(folder / "graph.yaml")],
         capture_output=True,
