@@ -430,34 +430,25 @@ class RowBlock:
 
     def __init__(self, batch: Batch, schema: Schema):
         n = len(batch)
-        ints: list[np.ndarray] = []
-        floats: list[np.ndarray] = []
-        plan: list[int] = []
+        cols: dict[bool, list[np.ndarray]] = {True: [], False: []}  # int?: 2-D columns
+        plan: list[int] = []  # per cell: float column j, or int column -1 - j
         masks: list[np.ndarray] = []
-        any_mask = False
         for f in schema.fields:
             col = batch.columns[f.name].reshape(n, -1)
-            width = col.shape[1]
-            if f.dtype.kind in "iu":
-                plan += [-1 - (len(ints) + k) for k in range(width)]
-                ints += [col[:, k] for k in range(width)]
-            else:
-                plan += [len(floats) + k for k in range(width)]
-                floats += [col[:, k] for k in range(width)]
+            is_int = f.dtype.kind in "iu"
+            first = sum(c.shape[1] for c in cols[is_int])
+            plan += [-1 - j if is_int else j for j in range(first, first + col.shape[1])]
+            cols[is_int].append(col)
             mask = batch.present.get(f.name)
-            any_mask |= mask is not None
-            masks += [np.ones(n, bool) if mask is None else mask] * width
+            masks.append(np.ones(n, bool) if mask is None else mask)
+            masks[-1] = np.broadcast_to(masks[-1][:, None], col.shape)
         self.t_ns = np.array(batch.t_ns, dtype=np.int64)
-        self.ints = np.empty((n, len(ints)), np.int64)
-        for k, c in enumerate(ints):
-            self.ints[:, k] = c
-        self.floats = np.empty((n, len(floats)), np.float64)
-        for k, c in enumerate(floats):
-            self.floats[:, k] = c
+        self.ints = _owned_block(cols[True], n, np.int64)
+        self.floats = _owned_block(cols[False], n, np.float64)
         self.plan = np.array(plan, np.int64)
         self.present = (
-            np.stack(masks, axis=1).astype(np.uint8)
-            if any_mask
+            np.concatenate(masks, axis=1).astype(np.uint8)
+            if batch.present
             else np.zeros((0, len(plan)), np.uint8)
         )
 
@@ -485,6 +476,13 @@ class RowBlock:
             out,
         )
         return memoryview(out)[:size]
+
+
+def _owned_block(cols: list[np.ndarray], n: int, dtype: type) -> np.ndarray:
+    """The columns side by side in a new C-ordered ``dtype`` array."""
+    if not cols:
+        return np.empty((n, 0), dtype)
+    return np.concatenate(cols, axis=1).astype(dtype)
 
 
 @functools.cache
