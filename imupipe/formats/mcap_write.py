@@ -183,7 +183,6 @@ class McapLogWriter:
         self.background = background
         self._pool: ThreadPoolExecutor | None = None
         self._jobs: collections.deque[Future] = collections.deque()
-        self._failed: BaseException | None = None
 
         self._f: BinaryIO | None = None
         self._closed = False
@@ -564,13 +563,8 @@ class McapLogWriter:
             self._jobs.popleft().result()
 
     def _run_job(self, job: Callable[..., None], args: tuple) -> None:
-        if self._failed is not None:
-            return  # nothing is written after a failed write (the stream may be torn)
-        try:
+        if not self._torn:  # nothing is written after a failed write
             job(*args)
-        except BaseException as exc:
-            self._failed = exc
-            raise
 
     def _drain(self) -> None:
         """Wait for every queued job; raise the first error."""
