@@ -530,6 +530,28 @@ class _Part:
         )
 
 
+def _joined_runs(blocks: list[tuple[np.ndarray, Any]]) -> Iterator[tuple[np.ndarray, Any]]:
+    """Consecutive runs of the same payload layout joined: one decode call each."""
+    group: list[tuple[np.ndarray, Any]] = []
+
+    def key(payloads: Any) -> int | None:
+        return payloads.shape[1] if isinstance(payloads, np.ndarray) else None
+
+    def joined() -> tuple[np.ndarray, Any]:
+        times = np.concatenate([t for t, _ in group])
+        if key(group[0][1]) is None:
+            return times, [d for _, ds in group for d in ds]
+        return times, np.concatenate([d for _, d in group])
+
+    for block in blocks:
+        if group and key(block[1]) != key(group[-1][1]):
+            yield joined()
+            group = []
+        group.append(block)
+    if group:
+        yield joined()
+
+
 def _sorted(t: np.ndarray) -> bool:
     return t.shape[0] < 2 or bool((t[1:] >= t[:-1]).all())
 
@@ -566,6 +588,8 @@ class StreamMerger:
         self._raw: dict[str, tuple[list[int], list[bytes]]] = {
             t.topic: ([], []) for t in plan.topics
         }
+        # (log times, payloads) runs from add_block, per topic, in arrival order
+        self._blocks: dict[str, list[tuple[np.ndarray, Any]]] = {t.topic: [] for t in plan.topics}
         self._n_raw = 0
         self._queue: dict[str, _Part | None] = {t.topic: None for t in plan.topics}
         self._hold: dict[str, _Part | None] = {t.topic: None for t in plan.topics}
@@ -593,13 +617,26 @@ class StreamMerger:
         times, datas = self._raw[topic]
         return times.append, datas.append
 
+    def add_block(self, topic: str, log_times: np.ndarray, payloads: Any) -> bool:
+        """Queue a run of messages at once: their log times and payloads (an (n, size)
+        uint8 array or a list of bytes). True when a decode round is due."""
+        self._blocks[topic].append((log_times, payloads))
+        self._n_raw += len(log_times)
+        return self._n_raw >= self.batch_size
+
     def _decode_pending(self) -> None:
         for topic, (times, datas) in self._raw.items():
-            if not datas:
+            blocks = self._blocks[topic]
+            if not datas and not blocks:
                 continue
-            part = self._decode(self.by_topic[topic], times, datas)
+            tr = self.by_topic[topic]
+            parts = [self._decode(tr, t, d) for t, d in _joined_runs(blocks)]
+            if datas:
+                parts.append(self._decode(tr, times, datas))
+            part = _Part.cat(parts)
             times.clear()
             datas.clear()
+            blocks.clear()
             self.messages[topic] += len(part)
             if self._released != _NEG:
                 fresh = part.t > self._released

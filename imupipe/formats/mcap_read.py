@@ -19,6 +19,12 @@ Robustness:
 * chunk CRCs are checked (when non-zero); a chunk that fails its CRC or does not
   decompress is skipped with a warning rather than yielding corrupt messages.
 
+Speed: for a long log, ``McapScan(..., blocks=True)`` finds a chunk's records with
+one numba kernel and yields each run of one channel's messages as a
+:class:`MessageBlock` of arrays (log times, payloads), with no Python object per
+message; the ``mcap`` source uses it for long logs. Every file gives the same messages,
+warnings and truncation either way (tested on the conformance suite).
+
 Use :func:`scan_mcap` when you want to look at ``.truncated`` / ``.warnings`` after
 iterating, or :func:`iter_mcap`, which does the same and also emits a
 :class:`McapWarning` through :mod:`warnings` when the file was damaged.
@@ -27,6 +33,7 @@ iterating, or :func:`iter_mcap`, which does the same and also emits a
 from __future__ import annotations
 
 import io
+import itertools
 import os
 import struct
 import warnings as _warnings
@@ -36,6 +43,7 @@ from dataclasses import dataclass, field
 from typing import IO, Any, NamedTuple
 
 import lz4.frame
+import numpy as np
 import zstandard
 
 __all__ = [
@@ -45,6 +53,7 @@ __all__ = [
     "McapMessage",
     "McapScan",
     "McapWarning",
+    "MessageBlock",
     "Schema",
     "iter_mcap",
     "scan_mcap",
@@ -150,6 +159,56 @@ class McapMessage(NamedTuple):
 
 
 _new_message = tuple.__new__
+
+
+@dataclass(frozen=True, slots=True)
+class MessageBlock:
+    """Consecutive messages of one channel inside a chunk, as arrays (what
+    ``McapScan(..., blocks=True)`` yields for chunked data): no Python object per
+    message."""
+
+    channel: Channel
+    schema: Schema | None
+    log_times: np.ndarray  # (n,) uint64
+    payloads: np.ndarray | list[bytes]  # (n, size) uint8 when the sizes are equal
+
+    @property
+    def topic(self) -> str:
+        return self.channel.topic
+
+    def __len__(self) -> int:
+        return int(self.log_times.shape[0])
+
+
+def _scan_records(data, op, body, end, cid, log):  # pragma: no cover - numba
+    """Record boundaries of decompressed chunk ``data`` (uint8): per record its opcode,
+    body start and end, and for a Message its channel id and log time. Stops at a
+    record that runs past the end. Returns (records, bytes consumed)."""
+    n = data.shape[0]
+    off = 0
+    k = 0
+    while off + 9 <= n:
+        ln = np.uint64(0)
+        for b in range(8):
+            ln |= np.uint64(data[off + 1 + b]) << np.uint64(8 * b)
+        if ln > np.uint64(n - off - 9):
+            break
+        e = off + 9 + np.int64(ln)
+        o = data[off]
+        op[k] = o
+        body[k] = off + 9
+        end[k] = e
+        if o == 5 and ln >= np.uint64(22):
+            cid[k] = np.int64(data[off + 9]) | (np.int64(data[off + 10]) << 8)
+            t = np.uint64(0)
+            for b in range(8):
+                t |= np.uint64(data[off + 15 + b]) << np.uint64(8 * b)
+            log[k] = t
+        else:
+            cid[k] = -1
+        off = e
+        k += 1
+    return k, off
 
 
 # --------------------------------------------------------------------------- parsing
@@ -287,6 +346,11 @@ class McapScan:
 
     With ``topics`` given, only messages on those topics are yielded; if the file is
     seekable and has a chunk index, chunks holding none of them are not decompressed.
+
+    With ``blocks=True`` the messages inside chunks come as :class:`MessageBlock` runs
+    (one per run of consecutive messages of a channel; their records are found by a
+    numba kernel), the rare messages outside chunks still as :class:`McapMessage`: the
+    fast way to read a long log. Both ways see the same messages and problems.
     """
 
     def __init__(
@@ -297,6 +361,7 @@ class McapScan:
         validate_crc: bool = True,
         warn: bool = False,
         max_record_size: int = DEFAULT_MAX_RECORD_SIZE,
+        blocks: bool = False,
     ) -> None:
         if isinstance(source, (str, os.PathLike)):
             self.path: str | None = os.fspath(source)
@@ -312,6 +377,7 @@ class McapScan:
         self._validate_crc = validate_crc
         self._warn = warn
         self._max_record = max_record_size
+        self._blocks = blocks
 
         self.truncated = False
         self.truncated_at: int | None = None
@@ -718,8 +784,11 @@ class McapScan:
             return b""
         return b""
 
-    def _chunk_messages(self, data: bytes, rec_off: int, partial: bool) -> Iterator[McapMessage]:
+    def _chunk_messages(self, data: bytes, rec_off: int, partial: bool) -> Iterator[Any]:
         """Messages in the decompressed records of one chunk (the hot loop)."""
+        if self._blocks:
+            yield from self._chunk_blocks(data, rec_off, partial)
+            return
         n = len(data)
         off = 0
         k = 0
@@ -765,6 +834,43 @@ class McapScan:
                 )
         finally:
             self.message_count += k
+
+    def _chunk_blocks(self, data: bytes, rec_off: int, partial: bool) -> Iterator[Any]:
+        """:meth:`_chunk_messages` as :class:`MessageBlock` runs (``blocks=True``)."""
+        from imupipe.algorithm.dcm import jit_kernel
+
+        buf = np.frombuffer(data, np.uint8)
+        most = len(data) // 9 + 1
+        op = np.empty(most, np.uint8)
+        body = np.empty(most, np.int64)
+        end = np.empty(most, np.int64)
+        cid = np.empty(most, np.int64)
+        log = np.empty(most, np.uint64)
+        k, off = jit_kernel(_scan_records)(buf, op, body, end, cid, log)
+        # runs of one channel's messages; every other record is a run of its own
+        key = np.where(cid[:k] >= 0, cid[:k], -1 - np.arange(k))
+        cuts = [0, *(np.flatnonzero(key[1:] != key[:-1]) + 1).tolist(), k] if k else []
+        for a, b in itertools.pairwise(cuts):
+            c = int(cid[a])
+            if c < 0:
+                self._inner_record(data, int(op[a]), int(body[a]), int(end[a]), rec_off)
+                continue
+            t = self._targets.get(c)
+            if t is None:
+                if c in self.channels:
+                    continue  # a topic not asked for
+                t = self._unknown_channel(c)
+                if t is None:
+                    continue
+            self.message_count += b - a
+            yield MessageBlock(
+                t[0], t[1], log[a:b].copy(), _payloads(buf, data, body[a:b] + _MSG_FIXED, end[a:b])
+            )
+        if off != len(data) and not partial:
+            self._problem(
+                f"Chunk at byte {rec_off}: {len(data) - off} stray bytes at the end of its "
+                "records; ignored"
+            )
 
     def _inner_record(self, data: bytes, op: int, body: int, end: int, rec_off: int) -> None:
         try:
@@ -958,6 +1064,15 @@ class McapScan:
             raise
         finally:
             self._finish(consumed)
+
+
+def _payloads(buf: np.ndarray, data: bytes, start: np.ndarray, end: np.ndarray):
+    """The payloads ``data[start[i]:end[i]]``: one (n, size) array if their sizes are
+    equal (a gather, no object per message), else a list of bytes."""
+    size = end - start
+    if (size == size[0]).all():
+        return buf[start[:, None] + np.arange(int(size[0]))]
+    return [data[a:b] for a, b in zip(start.tolist(), end.tolist(), strict=True)]
 
 
 def scan_mcap(

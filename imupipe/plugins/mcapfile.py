@@ -13,8 +13,9 @@ from typing import Any, Literal
 
 from pydantic import Field as ParamField
 
+from imupipe.algorithm.dcm import auto_backend
 from imupipe.formats import log_streams as ls
-from imupipe.formats.mcap_read import Channel, McapError, McapScan
+from imupipe.formats.mcap_read import Channel, McapError, McapScan, MessageBlock
 from imupipe.formats.mcap_write import McapLogWriter
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
@@ -176,28 +177,52 @@ class McapSource(LogSource):
     def batches(self, batch_size: int) -> Iterator[Batch]:
         plan = self._plan()
         merger = self.new_merger(batch_size)
-        self._scan = scan = McapScan(self.path, topics=plan.topic_names())
+        # A long log is read chunk by chunk as arrays (MessageBlock runs, found by a numba
+        # kernel); a short one message by message, without starting numba.
+        blocks = auto_backend(expected=self.total_hint()) == "numba"
+        self._scan = scan = McapScan(self.path, topics=plan.topic_names(), blocks=blocks)
         wanted = {t.topic: (t.msgtype, t.ros_version) for t in plan.topics}
         feeds: dict[int, tuple[Any, Any] | None] = {}
+
+        def feed_for(ch: Channel, sch: Any) -> tuple[Any, Any] | None:
+            """The merger's appenders for a channel, or None if it is not read."""
+            key = id(ch)
+            if key not in feeds:
+                want = wanted.get(ch.topic)
+                ok = (
+                    want is not None
+                    and sch is not None
+                    and ls.norm_type(sch.name) == want[0]
+                    and _ENCODINGS.get(ch.message_encoding) == want[1]
+                )
+                feeds[key] = merger.appenders(ch.topic) if ok else None
+            return feeds[key]
+
         try:
             last = None
             feed = None
             k = 0
             for m in scan:
+                if type(m) is MessageBlock:
+                    if feed_for(m.channel, m.schema) is None:
+                        continue
+                    # in the same rounds of batch_size messages as one by one, so that
+                    # the merge (its reorder window) does not depend on the read mode
+                    done, n = 0, len(m)
+                    while done < n:
+                        take = min(n - done, batch_size - k)
+                        part = slice(done, done + take)
+                        merger.add_block(m.channel.topic, m.log_times[part], m.payloads[part])
+                        done += take
+                        k += take
+                        if k >= batch_size:
+                            k = 0
+                            yield from merger.ready()
+                    continue
                 ch = m[0]
                 if ch is not last:
                     last = ch
-                    key = id(ch)
-                    if key not in feeds:
-                        sch, want = m[1], wanted.get(ch.topic)
-                        ok = (
-                            want is not None
-                            and sch is not None
-                            and ls.norm_type(sch.name) == want[0]
-                            and _ENCODINGS.get(ch.message_encoding) == want[1]
-                        )
-                        feeds[key] = merger.appenders(ch.topic) if ok else None
-                    feed = feeds[key]
+                    feed = feed_for(ch, m[1])
                 if feed is None:
                     continue
                 feed[0](m[3])

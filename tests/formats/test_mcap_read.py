@@ -20,6 +20,7 @@ from imupipe.formats.mcap_read import (
     McapError,
     McapScan,
     McapWarning,
+    MessageBlock,
     iter_mcap,
     scan_mcap,
 )
@@ -517,3 +518,52 @@ def test_large_attachment_is_skipped_not_loaded(tmp_path):
     scan = scan_mcap(cut)
     assert [bytes(m.data) for m in scan] == [b"before"]
     assert scan.truncated
+
+
+# --------------------------------------------------------------------------- blocks
+
+
+def _flat(scan) -> list[tuple]:
+    """(channel id, topic, log time, payload) of every message, blocks expanded."""
+    out = []
+    for m in scan:
+        if isinstance(m, MessageBlock):
+            payloads = [bytes(p) for p in m.payloads]
+            out += [
+                (m.channel.id, m.topic, int(t), p)
+                for t, p in zip(m.log_times.tolist(), payloads, strict=True)
+            ]
+        else:
+            out.append((m.channel.id, m.topic, m.log_time, m.data))
+    return out
+
+
+def _both_ways(data: bytes, **kw) -> None:
+    one = scan_mcap(io.BytesIO(data), **kw)
+    msgs = _flat(one)
+    blk = McapScan(io.BytesIO(data), warn=False, blocks=True, **kw)
+    blocks = _flat(blk)
+    assert blocks == msgs
+    assert (blk.message_count, blk.truncated, blk.truncated_at) == (
+        one.message_count, one.truncated, one.truncated_at,
+    )  # fmt: skip
+    assert blk.warnings == one.warnings
+
+
+
+@pytest.mark.parametrize("path", CONFORMANCE_FILES, ids=lambda p: p.stem)
+def test_blocks_see_the_same_messages_and_problems(path: Path):
+    _both_ways(path.read_bytes())
+
+
+def test_blocks_on_damaged_and_cut_files():
+    data, msgs = _write_mcap(2000, compression=CompressionType.ZSTD, chunk_size=16 * 1024)
+    for frac in (0.1, 0.5, 0.93):
+        _both_ways(data[: int(len(data) * frac)])
+    data, msgs = _write_mcap(400, compression=CompressionType.NONE, chunk_size=1024)
+    corrupt = bytearray(data)
+    corrupt[data.find(msgs[200][3]) + 1] ^= 0xFF  # a CRC failure
+    _both_ways(bytes(corrupt))
+    for cut in range(0, len(data), 97):  # cut anywhere, inside chunks too
+        _both_ways(data[:cut])
+    _both_ways(data, topics=["/nothing"])

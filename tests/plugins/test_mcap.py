@@ -46,6 +46,17 @@ T0 = 1_700_000_000_000_000_000
 # --------------------------------------------------------------------- helpers
 
 
+@pytest.fixture(autouse=True, params=["messages", "blocks"])
+def read_mode(request, monkeypatch):
+    """Every test here reads MCAP both ways: message by message (what a short log gets)
+    and in MessageBlock runs found by the numba kernel (what a long log gets)."""
+    import imupipe.plugins.mcapfile as mcapfile
+
+    backend = "numba" if request.param == "blocks" else "python"
+    monkeypatch.setattr(mcapfile, "auto_backend", lambda *a, **k: backend)
+    return request.param
+
+
 def physical_batch(n: int = 2000, *, seed: int = 0, uninit: int = 20) -> tuple[Schema, Batch]:
     """Physical-unit data: accel g, gyro deg/s, mag uT, temp degC, dcm/angles/angles2;
     orientation missing for the first ``uninit`` samples (before DCM init)."""
