@@ -15,7 +15,6 @@ also locates bad rows. Every way gives the same bytes and arrays.
 from __future__ import annotations
 
 import csv
-import functools
 import gzip
 import io
 import re
@@ -464,16 +463,8 @@ class RowBlock:
 
         n, cells = len(self.t_ns), len(self.plan)
         out = np.empty(n * (k.MAX_INT_CHARS + 1 + cells * (k.MAX_FLOAT_CHARS + 1)), np.uint8)
-        inv, pow5 = _ryu_tables()
         size = jit_kernel(k.format_rows_kernel)(
-            self.t_ns,
-            self.ints,
-            self.floats.view(np.uint64),
-            self.plan,
-            self.present,
-            inv,
-            pow5,
-            out,
+            self.t_ns, self.ints, self.floats.view(np.uint64), self.plan, self.present, out
         )
         return memoryview(out)[:size]
 
@@ -483,13 +474,6 @@ def _owned_block(cols: list[np.ndarray], n: int, dtype: type) -> np.ndarray:
     if not cols:
         return np.empty((n, 0), dtype)
     return np.concatenate(cols, axis=1).astype(dtype)
-
-
-@functools.cache
-def _ryu_tables() -> tuple[np.ndarray, np.ndarray]:
-    from imupipe.formats.csv_kernels import ryu_tables
-
-    return ryu_tables()
 
 
 def _slow_row(batch: Batch, schema: Schema, i: int) -> str:

@@ -50,6 +50,10 @@ def ryu_tables() -> tuple[np.ndarray, np.ndarray]:
     return inv, pow5
 
 
+# The tables are module globals, which numba compiles in as constants: passing them as
+# arguments down the helpers cost a reference-count update per call (~40 % of the time).
+_INV, _POW5 = ryu_tables()
+
 # numba types a mix of uint64 and int64 as float64: every constant below is a uint64.
 _U0 = np.uint64(0)
 _U1 = np.uint64(1)
@@ -120,7 +124,7 @@ def _pow5bits(e):
 
 
 @register_jitable
-def _shortest(bits, inv, pow5):
+def _shortest(bits):
     """Ryū's d2d: the shortest decimal ``digits · 10^exponent`` that reads back to the
     positive finite, non-zero double with these bits. Returns (digits, exponent)."""
     mantissa = bits & _M52
@@ -141,15 +145,15 @@ def _shortest(bits, inv, pow5):
         q = ((e2 * 78913) >> 18) - (1 if e2 > 3 else 0)
         e10 = q
         shift = -e2 + q + _POW5_INV_BITCOUNT + _pow5bits(q) - 1
-        lo = inv[q, 0]
-        hi = inv[q, 1]
+        lo = _INV[q, 0]
+        hi = _INV[q, 1]
     else:
         q = ((-e2 * 732923) >> 20) - (1 if -e2 > 1 else 0)
         e10 = q + e2
         i = -e2 - q
         shift = q - (_pow5bits(i) - _POW5_BITCOUNT)
-        lo = pow5[i, 0]
-        hi = pow5[i, 1]
+        lo = _POW5[i, 0]
+        hi = _POW5[i, 1]
     vr = _mul_shift64(mv, lo, hi, shift)
     vp = _mul_shift64(mv + _U2, lo, hi, shift)
     vm = _mul_shift64(mv - _U1 - mm_shift, lo, hi, shift)
@@ -260,7 +264,7 @@ def write_int(v, out, pos):
 
 
 @register_jitable
-def write_float(bits, out, pos, inv, pow5):
+def write_float(bits, out, pos):
     """``repr(x)`` for the float64 ``x`` with these bits (its uint64 view); returns the
     new position."""
     exponent = (bits >> _U52) & _M11
@@ -282,7 +286,7 @@ def write_float(bits, out, pos, inv, pow5):
         out[pos + 1] = 46
         out[pos + 2] = 48
         return pos + 3
-    digits, exp10 = _shortest(bits, inv, pow5)
+    digits, exp10 = _shortest(bits)
     n = _digit_count(digits)
     point = n + exp10  # the decimal point sits after this many digits
     if -4 < point <= 16:
@@ -330,7 +334,7 @@ def write_float(bits, out, pos, inv, pow5):
     return _write_digits(ue, out, pos, _digit_count(ue))
 
 
-def format_rows_kernel(t_ns, ints, floats, plan, present, inv, pow5, out):  # pragma: no cover
+def format_rows_kernel(t_ns, ints, floats, plan, present, out):  # pragma: no cover
     """CSV lines into ``out``: per row, ``t_ns`` then one cell per entry of ``plan``
     (``c >= 0``: float column ``floats[:, c]``, given as its uint64 view; ``c < 0``: int
     column ``ints[:, -1 - c]``), comma-separated, newline-terminated. A cell whose
@@ -348,7 +352,7 @@ def format_rows_kernel(t_ns, ints, floats, plan, present, inv, pow5, out):  # pr
                 continue
             p = plan[c]
             if p >= 0:
-                pos = write_float(floats[r, p], out, pos, inv, pow5)
+                pos = write_float(floats[r, p], out, pos)
             else:
                 pos = write_int(ints[r, -1 - p], out, pos)
         out[pos] = 10
