@@ -124,6 +124,14 @@ def _pow5bits(e):
 
 
 @register_jitable
+def _drop_digit(vr, vp, vm, last_removed, vr_trailing_zeros):
+    """One digit off vr, vp, vm (the general case, tracking whether everything dropped
+    from vr so far was zero)."""
+    vr_trailing_zeros &= last_removed == _U0
+    return vr // _U10, vp // _U10, vm // _U10, vr % _U10, vr_trailing_zeros
+
+
+@register_jitable
 def _shortest(bits):
     """Ryū's d2d: the shortest decimal ``digits · 10^exponent`` that reads back to the
     positive finite, non-zero double with these bits. Returns (digits, exponent)."""
@@ -181,19 +189,15 @@ def _shortest(bits):
         # the general case (rare): track trailing zeros for exact ties
         while vp // _U10 > vm // _U10:
             vm_trailing_zeros &= vm % _U10 == _U0
-            vr_trailing_zeros &= last_removed == _U0
-            last_removed = vr % _U10
-            vr //= _U10
-            vp //= _U10
-            vm //= _U10
+            vr, vp, vm, last_removed, vr_trailing_zeros = _drop_digit(
+                vr, vp, vm, last_removed, vr_trailing_zeros
+            )
             removed += 1
         if vm_trailing_zeros:
             while vm % _U10 == _U0:
-                vr_trailing_zeros &= last_removed == _U0
-                last_removed = vr % _U10
-                vr //= _U10
-                vp //= _U10
-                vm //= _U10
+                vr, vp, vm, last_removed, vr_trailing_zeros = _drop_digit(
+                    vr, vp, vm, last_removed, vr_trailing_zeros
+                )
                 removed += 1
         if vr_trailing_zeros and last_removed == _U5 and vr % _U2 == _U0:
             last_removed = _U4  # round half to even
