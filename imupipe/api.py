@@ -1,9 +1,8 @@
 """Everything a plugin author needs, in one import: ``from imupipe.api import ...``."""
 
-from imupipe.errors import DataError, SchemaMismatch
+from imupipe.errors import DataError, ParamError, SchemaMismatch
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
-from imupipe.pipeline.build import ParamError
 from imupipe.pipeline.params import FilePath, Params
 from imupipe.pipeline.plugin import NodeContext, Sink, Source, Stage, require_fields
 from imupipe.pipeline.schema import FLOAT, INT, Field, Schema

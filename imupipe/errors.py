@@ -26,6 +26,21 @@ class PluginConflictError(ConfigError):
     """Two distributions register a plugin with the same kind and name."""
 
 
+class PluginLoadError(ConfigError):
+    """A plugin module cannot be used: it implements an unknown hook, or a graph-local
+    plugin file does not import."""
+
+
+class ParamError(ImupipeError):
+    """Raised by a plugin for a bad parameter value; ``param`` locates it in the file."""
+
+    exit_code = 2
+
+    def __init__(self, param: str, message: str):
+        super().__init__(message)
+        self.param = param
+
+
 @dataclass(frozen=True)
 class Diagnostic:
     """One problem in a graph file, reported as ``file:line:column: message``.

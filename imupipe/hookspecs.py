@@ -43,3 +43,7 @@ def imupipe_register_presets(
     that says ``preset: NAME`` gets its plugin's section, and the node's own
     keys override it.
     """
+
+
+#: The names of every hook above (a plugin's ``imupipe_*`` function must be one of them).
+HOOK_NAMES: tuple[str, ...] = ("imupipe_register_plugins", "imupipe_register_presets")

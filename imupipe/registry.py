@@ -7,23 +7,30 @@
 
 from __future__ import annotations
 
-import difflib
 import functools
+import hashlib
+import importlib
 import importlib.metadata as md
+import importlib.util
 import logging
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import pluggy
 
 from imupipe import __version__, hookspecs
-from imupipe.errors import PluginConflictError
+from imupipe.errors import PluginConflictError, PluginLoadError
 from imupipe.pipeline.plugin import Kind, Plugin, Sink, Source, Stage
+from imupipe.text import did_you_mean
 
 ENTRY_POINT_GROUP = "imupipe"
 KINDS: tuple[Kind, ...] = ("source", "stage", "sink")
 log = logging.getLogger("imupipe.registry")
+#: Key of the load-error list in the ``origins`` map of :func:`make_plugin_manager`.
+LOAD_ERRORS = "load_errors"
 
 
 @dataclass(frozen=True)
@@ -75,17 +82,40 @@ class Registry:
     def suggest(self, kind: Kind, name: str) -> str | None:
         return did_you_mean(name, self.names(kind))
 
+    def with_file_plugin(self, path: Path) -> Registry:
+        """A copy of this registry with the plugin module at ``path`` added (a graph's
+        ``plugins:`` entry); same conflict rules as installed plugins."""
+        pm = pluggy.PluginManager(hookspecs.PROJECT)
+        pm.add_hookspecs(hookspecs)
+        origins: dict[Any, Any] = {}
+        register_file_plugin(pm, origins, path)
+        local = build_registry(pm, origins)
+        merged = Registry(
+            dict(self.plugins),
+            dict(self.presets),
+            dict(self.preset_origins),
+            list(self.load_errors),
+        )
+        for key, info in local.plugins.items():
+            if key in merged.plugins:
+                raise PluginConflictError(
+                    f"{path}: {key[0]} '{key[1]}' is already registered by "
+                    f"{merged.plugins[key].origin}; rename it"
+                )
+            merged.plugins[key] = info
+        for name, sections in local.presets.items():
+            if name in merged.presets:
+                raise PluginConflictError(f"{path}: preset '{name}' is already registered")
+            merged.presets[name] = sections
+            merged.preset_origins[name] = local.preset_origins[name]
+        return merged
+
     def preset(self, name: str, plugin: str) -> Mapping[str, Any] | None:
         """The preset's section for ``plugin`` ({} if the preset has none); None if unknown."""
         sections = self.presets.get(name)
         if sections is None:
             return None
         return sections.get(plugin, {})
-
-
-def did_you_mean(word: str, candidates: list[str]) -> str | None:
-    matches = difflib.get_close_matches(word, candidates, n=1, cutoff=0.6)
-    return matches[0] if matches else None
 
 
 def _kind_of(cls: type) -> Kind:
@@ -95,42 +125,105 @@ def _kind_of(cls: type) -> Kind:
     raise TypeError(f"{cls!r} is not a subclass of Source, Stage or Sink")
 
 
+#: Environment variable: comma-separated distribution or entry-point names whose plugins
+#: are not loaded (``*`` or ``all``: every third-party plugin), like tox's and datasette's
+#: switches; ``imupipe --no-plugins`` sets it to ``*`` for one command.
+DISABLE_ENV = "IMUPIPE_DISABLE_PLUGINS"
+
+
+def disabled_plugins() -> frozenset[str]:
+    """The names listed in ``IMUPIPE_DISABLE_PLUGINS`` (lower case)."""
+    raw = os.environ.get(DISABLE_ENV, "")
+    return frozenset(n.strip().lower() for n in raw.split(",") if n.strip())
+
+
+def _is_disabled(ep: md.EntryPoint, dist_name: str, disabled: frozenset[str]) -> bool:
+    if not disabled:
+        return False
+    return bool({"*", "all", dist_name.lower(), ep.name.lower()} & disabled)
+
+
 def make_plugin_manager(*, entry_points: bool = True) -> tuple[pluggy.PluginManager, dict]:
     """Create the pluggy manager with built-ins and (optionally) entry-point plugins.
 
     Returns the manager and a map from each registered plugin object to its Origin.
+    Entry points that fail to import, or that ``IMUPIPE_DISABLE_PLUGINS`` names, are
+    left out; why is kept in ``origins[LOAD_ERRORS]`` for :func:`build_registry`.
     """
     from imupipe import plugins as builtins
 
     pm = pluggy.PluginManager(hookspecs.PROJECT)
     pm.add_hookspecs(hookspecs)
-    origins: dict[int, Origin] = {}
-    errors: list[str] = []
-    for module in builtins.BUILTIN_MODULES:
-        pm.register(module, name=module.__name__)
-        origins[id(module)] = Origin("imupipe", __version__, module.__name__, True)
+    origins: dict[Any, Any] = {LOAD_ERRORS: []}
+    for name in builtins.BUILTIN_MODULES:
+        module = importlib.import_module(name)
+        pm.register(module, name=name)
+        origins[id(module)] = Origin("imupipe", __version__, name, True)
     if entry_points:
+        disabled = disabled_plugins()
         for ep in md.entry_points(group=ENTRY_POINT_GROUP):
             dist = ep.dist
             dist_name = dist.metadata["Name"] if dist else "?"
             dist_version = dist.version if dist else "?"
+            if _is_disabled(ep, dist_name, disabled):
+                log.info("plugin '%s' from %s disabled by %s", ep.name, dist_name, DISABLE_ENV)
+                continue
             try:
                 obj = ep.load()
             except Exception as exc:  # a broken plugin must not break imupipe
-                msg = f"plugin '{ep.name}' from {dist_name} {dist_version} failed to load: {exc}"
+                msg = (
+                    f"plugin '{ep.name}' from {dist_name} {dist_version} failed to load: "
+                    f"{exc} (skip it with {DISABLE_ENV}={dist_name})"
+                )
                 log.warning(msg)
-                errors.append(msg)
+                origins[LOAD_ERRORS].append(msg)
                 continue
             if pm.is_registered(obj):
                 continue
             pm.register(obj, name=f"{dist_name}:{ep.name}")
             origins[id(obj)] = Origin(dist_name, dist_version, ep.value, False)
-    pm._imupipe_load_errors = errors  # type: ignore[attr-defined]
     return pm, origins
 
 
-def build_registry(pm: pluggy.PluginManager, origins: Mapping[int, Origin]) -> Registry:
-    registry = Registry(load_errors=list(getattr(pm, "_imupipe_load_errors", [])))
+def register_file_plugin(pm: pluggy.PluginManager, origins: dict[Any, Any], path: Path) -> None:
+    """Import the plugin module at ``path`` (a graph's ``plugins:`` entry, like tox's
+    ``toxfile.py``) and register it; a failing import is a :class:`PluginLoadError`."""
+    name = f"imupipe_local_{hashlib.sha1(str(path).encode()).hexdigest()[:12]}"
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise PluginLoadError(f"{path}: not a Python file")
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as exc:
+        raise PluginLoadError(f"{path}: the plugin file failed to import: {exc}") from None
+    pm.register(module, name=str(path))
+    origins[id(module)] = Origin("graph-local", "-", str(path), False)
+
+
+def check_hooks(pm: pluggy.PluginManager) -> None:
+    """Every ``imupipe_*`` function of a plugin must be a known hook: a misspelt hook
+    would otherwise register nothing, silently (pluggy's ``check_pending``)."""
+    try:
+        pm.check_pending()
+    except pluggy.PluginValidationError as exc:
+        plugin = pm.get_name(exc.plugin) if exc.plugin is not None else "?"
+        hooks = sorted(hookspecs.HOOK_NAMES)
+        raise PluginLoadError(
+            f"plugin {plugin}: {_unknown_hook(str(exc))}; the hooks are " + ", ".join(hooks)
+        ) from None
+
+
+def _unknown_hook(text: str) -> str:
+    name = text.split("'")[1] if "'" in text else text
+    hint = did_you_mean(name, hookspecs.HOOK_NAMES)
+    return f"unknown hook '{name}'" + (f" (did you mean '{hint}'?)" if hint else "")
+
+
+def build_registry(pm: pluggy.PluginManager, origins: Mapping[Any, Any]) -> Registry:
+    """Call the registration hooks of every plugin in ``pm`` (checked first)."""
+    check_hooks(pm)
+    registry = Registry(load_errors=list(origins.get(LOAD_ERRORS, [])))
     unknown = Origin("?", "?", "?", False)
 
     for impl in pm.hook.imupipe_register_plugins.get_hookimpls():

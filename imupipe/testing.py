@@ -13,14 +13,17 @@
         assert result.output("out").columns["my_field"].shape == (n, 3)
 
 ``memory`` is a source and a sink that exist only in test registries: the
-source yields batches you hand it, and the sink keeps what reaches it.
+source yields batches you hand it, and the sink keeps what reaches it. Nothing is
+kept in module globals: each :func:`build_yaml` binds its ``data`` to a fresh copy of
+the registry, and each memory sink keeps what it received on itself, so one test's
+data can never reach another's.
 """
 
 from __future__ import annotations
 
 import textwrap
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -38,11 +41,6 @@ from imupipe.pipeline.plugin import Sink, Source
 from imupipe.pipeline.schema import Field, Schema
 from imupipe.registry import Registry, build_registry, make_plugin_manager
 
-#: Data handed to ``memory`` sources, by name: (schema, list of batches).
-_DATA: dict[str, tuple[Schema, list[Batch]]] = {}
-#: What ``memory`` sinks received, by node id.
-_RECEIVED: dict[str, list[tuple[str, Batch]]] = {}
-
 
 class MemorySourceParams(Params):
     data: str = ParamField(description="name of the data set handed to run_yaml(data=...)")
@@ -52,14 +50,16 @@ class MemorySource(Source):
     name = "memory"
     summary = "Test source: yields batches handed to imupipe.testing.run_yaml"
     Params = MemorySourceParams
+    #: data sets by name: (schema, batches); bound per build by :func:`build_yaml`
+    datasets: Mapping[str, tuple[Schema, list[Batch]]] = {}
 
     def schema(self) -> Schema:
-        if self.params.data not in _DATA:
+        if self.params.data not in self.datasets:
             raise ValueError(f"no test data named {self.params.data!r}")
-        return _DATA[self.params.data][0]
+        return self.datasets[self.params.data][0]
 
     def batches(self, batch_size: int) -> Iterator[Batch]:
-        for batch in _DATA[self.params.data][1]:
+        for batch in self.datasets[self.params.data][1]:
             for start in range(0, len(batch), batch_size):
                 yield batch.slice(start, start + batch_size)
 
@@ -69,10 +69,10 @@ class MemorySink(Sink):
     summary = "Test sink: keeps every batch it receives"
 
     def open(self) -> None:
-        _RECEIVED[self.ctx.node_id] = []
+        self.received: list[tuple[str, Batch]] = []
 
     def write(self, batch: Batch, input_id: str) -> None:
-        _RECEIVED[self.ctx.node_id].append((input_id, batch))
+        self.received.append((input_id, batch))
 
 
 @hookimpl
@@ -99,9 +99,13 @@ class Result:
     graph: BuiltGraph
     report: RunReport
 
+    def received(self, sink_id: str) -> list[tuple[str, Batch]]:
+        """(input id, batch) of every batch the memory sink ``sink_id`` received."""
+        return list(getattr(self.graph.nodes[sink_id], "received", []))
+
     def output(self, sink_id: str) -> Batch:
         """Everything the memory sink ``sink_id`` received, as one batch."""
-        batches = [b for _, b in _RECEIVED.get(sink_id, [])]
+        batches = [b for _, b in self.received(sink_id)]
         if not batches:
             schema = self.graph.sinks()[sink_id].schemas
             return Batch.empty(next(iter(schema.values())))
@@ -118,11 +122,24 @@ def build_yaml(
     name: str = "graph.yaml",
 ) -> BuiltGraph:
     """Write ``text`` to ``tmp_path/name`` and build it (raises GraphError)."""
-    for key, batch in (data or {}).items():
-        _DATA[key] = (schema_of(batch), [batch])
+    registry = registry or make_registry()
+    if data:
+        registry = with_data(registry, data)
     path = tmp_path / name
     path.write_text(textwrap.dedent(text))
-    return build_graph(load_graph(path, overrides), registry or make_registry())
+    return build_graph(load_graph(path, overrides), registry)
+
+
+def with_data(registry: Registry, data: Mapping[str, Batch]) -> Registry:
+    """A copy of ``registry`` whose ``memory`` source serves ``data`` (by name)."""
+    info = registry.get("source", "memory")
+    if info is None:
+        raise ValueError("data= needs a registry made by imupipe.testing.make_registry")
+    datasets = {key: (schema_of(batch), [batch]) for key, batch in data.items()}
+    bound = type("MemorySource", (info.cls,), {"datasets": datasets})
+    plugins = dict(registry.plugins)
+    plugins[("source", "memory")] = replace(info, cls=bound)
+    return replace(registry, plugins=plugins)
 
 
 def run_yaml(text: str, tmp_path: Path, *, batch_size: int = 4096, **kwargs: Any) -> Result:

@@ -16,20 +16,11 @@ from typing import Any
 from pydantic import ValidationError
 
 from imupipe.errors import Diagnostic, GraphError, ImupipeError, SchemaMismatch
+from imupipe.errors import ParamError as ParamError  # re-exported: plugins import it here
 from imupipe.pipeline.graph import GraphSpec, NodeSpec, suggestion
 from imupipe.pipeline.plugin import NodeContext, Plugin, Sink, Source, Stage
 from imupipe.pipeline.schema import Schema
 from imupipe.registry import Registry, load_registry
-
-
-class ParamError(ImupipeError):
-    """Raised by a plugin for a bad parameter value; ``param`` locates it in the file."""
-
-    exit_code = 2
-
-    def __init__(self, param: str, message: str):
-        super().__init__(message)
-        self.param = param
 
 
 @dataclass
@@ -52,7 +43,7 @@ class BuiltGraph:
 
 
 def build_graph(spec: GraphSpec, registry: Registry | None = None) -> BuiltGraph:
-    registry = registry or load_registry()
+    registry = _with_local_plugins(spec, registry or load_registry())
     problems: list[Diagnostic] = []
     params: dict[str, Any] = {}
     classes: dict[str, type[Plugin]] = {}
@@ -99,6 +90,17 @@ def build_graph(spec: GraphSpec, registry: Registry | None = None) -> BuiltGraph
         for up in n.input_ids:
             children[up].append(n.id)
     return BuiltGraph(spec, nodes, schemas, order, children)
+
+
+def _with_local_plugins(spec: GraphSpec, registry: Registry) -> Registry:
+    """``registry`` plus the graph's ``plugins:`` files; a file that fails to import or
+    clashes with an installed plugin is a positioned graph error."""
+    for path, pos in spec.plugin_files:
+        try:
+            registry = registry.with_file_plugin(path)
+        except ImupipeError as exc:
+            raise GraphError([spec.diag(pos, str(exc))]) from None
+    return registry
 
 
 def _dedupe(items: list[Diagnostic]) -> list[Diagnostic]:

@@ -27,10 +27,11 @@ from imupipe.pipeline.yamlpos import (
     positions,
     to_python,
 )
+from imupipe.text import suggestion
 
 FORMAT_VERSION = 1
 SECTIONS: dict[str, Kind] = {"sources": "source", "stages": "stage", "sinks": "sink"}
-TOP_LEVEL_KEYS = ("imupipe", "sources", "stages", "sinks", "description")
+TOP_LEVEL_KEYS = ("imupipe", "sources", "stages", "sinks", "description", "plugins")
 RESERVED_NODE_KEYS = ("plugin", "inputs")
 NODE_ID = re.compile(r"^[A-Za-z0-9_-]+$")
 
@@ -72,20 +73,14 @@ class GraphSpec:
     base_dir: Path
     nodes: dict[str, NodeSpec] = field(default_factory=dict)
     description: str = ""
+    #: graph-local plugin files (``plugins:``), resolved against the graph's folder
+    plugin_files: list[tuple[Path, Pos]] = field(default_factory=list)
 
     def of_kind(self, kind: Kind) -> list[NodeSpec]:
         return [n for n in self.nodes.values() if n.kind == kind]
 
     def diag(self, pos: Pos, message: str) -> Diagnostic:
         return Diagnostic(self.file, pos.line, pos.column, message)
-
-
-def suggestion(word: str, options: list[str]) -> str:
-    """`` (did you mean 'x'?)`` for the closest of ``options``, or ``""``."""
-    from imupipe.registry import did_you_mean
-
-    match = did_you_mean(word, options)
-    return f" (did you mean '{match}'?)" if match else ""
 
 
 def load_graph(path: str | Path, overrides: list[str] | None = None) -> GraphSpec:
@@ -139,6 +134,8 @@ def parse_graph(text: str, file: str, base_dir: Path) -> tuple[GraphSpec, list[D
             spec.description = str(to_python(value))
         elif key in SECTIONS:
             problems += _parse_section(spec, SECTIONS[key], value, first_id_pos)
+        elif key == "plugins":
+            problems += _parse_plugin_files(spec, value)
         else:
             problems.append(
                 spec.diag(
@@ -159,6 +156,26 @@ def parse_graph(text: str, file: str, base_dir: Path) -> tuple[GraphSpec, list[D
     if "sinks" not in seen_top:
         problems.append(spec.diag(Pos(1, 1), "the graph has no 'sinks' section"))
     return spec, problems
+
+
+def _parse_plugin_files(spec: GraphSpec, node: Node) -> list[Diagnostic]:
+    """``plugins: [my_stages.py, ...]``: Python files beside the graph whose hooks are
+    registered for this graph only (for one-off plugins without packaging)."""
+    items = node.value if isinstance(node, SequenceNode) else None
+    if items is None:
+        return [spec.diag(Pos.of(node), "'plugins' must be a list of .py files")]
+    problems: list[Diagnostic] = []
+    for item in items:
+        value = to_python(item) if isinstance(item, ScalarNode) else None
+        if not isinstance(value, str) or not value.endswith(".py"):
+            problems.append(spec.diag(Pos.of(item), "a 'plugins' entry must be a .py file"))
+            continue
+        path = (spec.base_dir / value).resolve()
+        if not path.is_file():
+            problems.append(spec.diag(Pos.of(item), f"plugin file not found: {path}"))
+            continue
+        spec.plugin_files.append((path, Pos.of(item)))
+    return problems
 
 
 def _parse_section(

@@ -1,23 +1,26 @@
 """The built-in plugins.
 
-Every module in this package is a plugin module: it implements the same hooks
-(``imupipe_register_plugins``, ``imupipe_register_presets``) that a third-party
-plugin does, and the registry registers each of them like an entry point.
+Every module listed in :data:`BUILTIN_MODULES` is a plugin module: it implements the
+same hooks (``imupipe_register_plugins``, ``imupipe_register_presets``) that a
+third-party plugin does, and the registry registers each of them like an entry point.
+The list is explicit (as tox 4 lists its built-ins) so that helper modules need no
+naming convention and a new built-in is one reviewed line.
 """
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
-from types import ModuleType
-
-
-def _load() -> list[ModuleType]:
-    modules = []
-    for info in sorted(pkgutil.iter_modules(__path__), key=lambda i: i.name):
-        if not info.name.startswith("_"):
-            modules.append(importlib.import_module(f"{__name__}.{info.name}"))
-    return modules
-
-
-BUILTIN_MODULES: list[ModuleType] = _load()
+BUILTIN_MODULES: tuple[str, ...] = (
+    "imupipe.plugins.calibration",
+    "imupipe.plugins.console",
+    "imupipe.plugins.csvfile",
+    "imupipe.plugins.declination",
+    "imupipe.plugins.evaluate",
+    "imupipe.plugins.mcapfile",
+    "imupipe.plugins.orientation",
+    "imupipe.plugins.peers",
+    "imupipe.plugins.plot",
+    "imupipe.plugins.presets",
+    "imupipe.plugins.rosbag",
+    "imupipe.plugins.serialport",
+    "imupipe.plugins.trim",
+)

@@ -41,9 +41,8 @@ def test_fan_out_delivers_the_same_data_to_every_branch(tmp_path):
 
 
 def test_batches_respect_batch_size(tmp_path):
-    from imupipe import testing
 
-    run_yaml(
+    r = run_yaml(
         """
         imupipe: 1
         sources: {imu: {plugin: memory, data: d}}
@@ -54,7 +53,7 @@ def test_batches_respect_batch_size(tmp_path):
         data={"d": make_batch(1000)},
         batch_size=100,
     )
-    sizes = [len(b) for _, b in testing._RECEIVED["out"]]
+    sizes = [len(b) for _, b in r.received("out")]
     assert sizes == [100] * 10
 
 

@@ -311,9 +311,7 @@ def test_batches_are_at_most_batch_size(tmp_path):
     rec = raw_records(1000, seed=12)
     with PtyEmulator(rec, "raw", speed=None) as emu:
         r = run_yaml(graph(emu.path, count=1000, latency=5), tmp_path, batch_size=64)
-    from imupipe.testing import _RECEIVED
-
-    sizes = [len(b) for _, b in _RECEIVED["out"]]
+    sizes = [len(b) for _, b in r.received("out")]
     assert sum(sizes) == 1000 and max(sizes) <= 64
     assert (r.output("out").columns["temp"] == rec["temp"]).all()
 
