@@ -166,7 +166,7 @@ def make_plugin_manager(*, entry_points: bool = True) -> tuple[pluggy.PluginMana
             dist_name = dist.metadata["Name"] if dist else "?"
             dist_version = dist.version if dist else "?"
             if _is_disabled(ep, dist_name, disabled):
-                log.info("plugin '%s' from %s disabled by %s", ep.name, dist_name, DISABLE_ENV)
+                log.debug("plugin %r from %s disabled by %s", ep.name, dist_name, DISABLE_ENV)
                 continue
             try:
                 obj = ep.load()

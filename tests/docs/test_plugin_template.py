@@ -168,3 +168,18 @@ def test_the_guides_test_example_passes(doc_modules, tmp_path):
     (tests,) = [m for m in doc_modules if hasattr(m, "test_batch_size_does_not_matter")]
     tests.test_batch_size_does_not_matter(tmp_path)
     tests.test_raw_counts_are_refused(tmp_path)
+
+
+def test_the_guides_pyproject_installs_as_written():
+    """Every line of the guide's pyproject snippet is in the template's pyproject, which
+    CI installs with pip; and the snippet has what `pip install .` needs."""
+    import tomllib
+
+    guide = (REPO / "docs" / "plugins.md").read_text()
+    snippet = re.search(r"```toml\n(\[build-system\].*?)```", guide, re.S).group(1)
+    parsed = tomllib.loads(snippet)
+    assert parsed["build-system"]["build-backend"] and parsed["project"]["version"]
+    template = (TEMPLATE / "pyproject.toml").read_text()
+    template_lines = {line.split("#")[0].strip() for line in template.splitlines()}
+    for line in snippet.splitlines():
+        assert line.strip() in template_lines, line

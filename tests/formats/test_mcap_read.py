@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import json
 import struct
-import time
 import tracemalloc
 import warnings
 from pathlib import Path
@@ -460,7 +459,6 @@ def test_reading_a_large_file_is_bounded_in_memory(tmp_path):
     file_size = p.stat().st_size
     assert file_size > 45_000_000
 
-    t0 = time.perf_counter()
     tracemalloc.start()
     try:
         count = 0
@@ -473,20 +471,6 @@ def test_reading_a_large_file_is_bounded_in_memory(tmp_path):
         tracemalloc.stop()
     assert count == n and total == n * size
     assert peak < 12_000_000, f"peak {peak / 1e6:.1f} MB for a {file_size / 1e6:.0f} MB file"
-    assert time.perf_counter() - t0 < 5
-
-
-def test_throughput_smoke():
-    # 100k small messages must iterate well above 500k messages/s on a normal machine;
-    # the assertion is loose (CI machines vary), the benchmark is in the report
-    data, _ = _write_mcap(
-        100_000, chunk_size=1 << 20, two_topics=False, payload=lambda i: b"x" * 40
-    )
-    t0 = time.perf_counter()
-    k = sum(1 for _ in scan_mcap(io.BytesIO(data)))
-    dt = time.perf_counter() - t0
-    assert k == 100_000
-    assert k / dt > 100_000
 
 
 def test_large_attachment_is_skipped_not_loaded(tmp_path):

@@ -43,3 +43,121 @@ def test_builtins_and_entry_points_come_through_the_same_manager():
     assert third is not None and not third.origin.builtin
     assert third.origin.distribution == "imupipe-hello"
     assert "arduimu_v3" in reg.presets
+
+
+# --------------------------------------------------------------- plugin loading that tells
+
+
+def test_a_misspelt_hook_is_an_error_naming_the_plugin_and_the_hook():
+    from imupipe.errors import PluginLoadError
+
+    mod = types.ModuleType("typo_plugin")
+    mod.imupipe_register_plugin = hookimpl(lambda register: None)  # the 's' is missing
+    with pytest.raises(PluginLoadError) as info:
+        make_registry(mod)
+    msg = str(info.value)
+    assert "typo_plugin" in msg
+    assert "unknown hook 'imupipe_register_plugin'" in msg
+    assert "did you mean 'imupipe_register_plugins'" in msg
+    assert info.value.exit_code == 2
+
+
+def test_builtins_are_an_explicit_list_covering_every_plugin_module():
+    import importlib
+    import pkgutil
+
+    import imupipe.plugins as builtins
+
+    with_hooks = set()
+    for info in pkgutil.iter_modules(builtins.__path__):
+        module = importlib.import_module(f"imupipe.plugins.{info.name}")
+        if any(name.startswith("imupipe_") for name in vars(module)):
+            with_hooks.add(module.__name__)
+    assert with_hooks == set(builtins.BUILTIN_MODULES)
+
+
+@pytest.mark.parametrize("value", ["imupipe-hello", "IMUPIPE-HELLO", "*", "all", "x, imupipe-hello"])
+def test_disable_plugins_env_skips_a_distribution(monkeypatch, value):
+    from imupipe.registry import build_registry, make_plugin_manager
+
+    monkeypatch.setenv("IMUPIPE_DISABLE_PLUGINS", value)
+    reg = build_registry(*make_plugin_manager())
+    assert reg.get("stage", "accel_norm") is None  # imupipe-hello's stage
+    assert reg.get("stage", "propagate") is not None  # built-ins are never disabled
+
+
+def test_disable_plugins_env_leaves_other_distributions(monkeypatch):
+    from imupipe.registry import build_registry, make_plugin_manager
+
+    monkeypatch.setenv("IMUPIPE_DISABLE_PLUGINS", "some-other-dist")
+    reg = build_registry(*make_plugin_manager())
+    assert reg.get("stage", "accel_norm") is not None
+
+
+LOCAL_PLUGIN = '''
+from imupipe.api import Params, Stage, hookimpl
+
+
+class Double(Stage):
+    name = "double_accel"
+    summary = "doubles accel (a graph-local plugin)"
+    Params = Params
+
+    def output_schema(self, schema):
+        return schema
+
+    def process(self, batch):
+        return batch.with_columns({"accel": batch["accel"] * 2})
+
+
+@hookimpl
+def imupipe_register_plugins(register):
+    register(Double)
+'''
+
+LOCAL_GRAPH = """
+imupipe: 1
+plugins: [local_stages.py]
+sources: {imu: {plugin: memory, data: d}}
+stages: {x2: {plugin: double_accel, inputs: [imu]}}
+sinks: {out: {plugin: memory, inputs: [x2]}}
+"""
+
+
+def test_a_graph_local_plugin_file_runs_like_an_installed_one(tmp_path):
+    from imupipe.testing import make_batch, run_yaml
+
+    (tmp_path / "local_stages.py").write_text(LOCAL_PLUGIN)
+    b = make_batch(50)
+    out = run_yaml(LOCAL_GRAPH, tmp_path, data={"d": b}).output("out")
+    assert (out["accel"] == 2 * b["accel"]).all()
+
+
+def test_a_broken_graph_local_plugin_is_a_positioned_graph_error(tmp_path):
+    from imupipe.errors import GraphError
+    from imupipe.testing import build_yaml, make_batch
+
+    (tmp_path / "local_stages.py").write_text("def broken(:\n")
+    with pytest.raises(GraphError) as info:
+        build_yaml(LOCAL_GRAPH, tmp_path, data={"d": make_batch(5)})
+    msg = str(info.value)
+    assert "graph.yaml:3:11:" in msg and "failed to import" in msg
+
+
+def test_a_graph_local_plugin_cannot_shadow_an_installed_one(tmp_path):
+    from imupipe.errors import GraphError
+    from imupipe.testing import build_yaml, make_batch
+
+    (tmp_path / "local_stages.py").write_text(LOCAL_PLUGIN.replace("double_accel", "scale"))
+    with pytest.raises(GraphError) as info:
+        build_yaml(LOCAL_GRAPH, tmp_path, data={"d": make_batch(5)})
+    assert "stage 'scale' is already registered by imupipe" in str(info.value)
+
+
+def test_a_missing_graph_local_plugin_file_is_reported(tmp_path):
+    from imupipe.errors import GraphError
+    from imupipe.testing import build_yaml
+
+    with pytest.raises(GraphError) as info:
+        build_yaml(LOCAL_GRAPH, tmp_path)
+    assert "graph.yaml:3:11: plugin file not found" in str(info.value)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -155,16 +153,14 @@ def test_python_and_numpy_classifiers_agree(parts, final):
         assert few == many
 
 
-def test_raw_parser_throughput():
+def test_raw_parser_reads_every_frame_of_a_long_stream():
+    # the speed of this loop is measured in bench/, not asserted here
     rec, _ = raw_frames(20000)
     data = encode_raw_records(rec)
     p = RawParser()
-    t = time.perf_counter()
     for i in range(0, len(data), 4096):
         p.feed(data[i : i + 4096], 0)
-    rate = len(data) / (time.perf_counter() - t)
     assert p.stats.frames_ok == 20000
-    assert rate > 100 * 11520  # >= 100x the 115200-baud data rate
 
 
 # ------------------------------------------------------------------ stock binary
