@@ -97,16 +97,36 @@ class Batch:
         )
 
 
-def check_batch(batch: Batch, schema: Schema) -> None:
-    """Assert that ``batch`` conforms to ``schema`` (used by tests and imupipe.testing)."""
-    n = len(batch)
-    assert batch.t_ns.dtype == np.int64 and batch.t_ns.shape == (n,), "t_ns must be int64 (n,)"
-    assert set(batch.columns) == set(schema.names), (
-        f"batch fields {sorted(batch.columns)} != schema fields {sorted(schema.names)}"
-    )
+def batch_mismatch(batch: Batch, schema: Schema) -> str | None:
+    """Why ``batch`` does not match ``schema`` (field set, per-row shape, length, dtype
+    kind, masks), or None when it does. Cheap: a few comparisons per field, no data
+    pass; the executor runs it on every batch a node emits."""
+    t = batch.t_ns
+    if not isinstance(t, np.ndarray) or t.ndim != 1 or t.dtype.kind != "i":
+        return "t_ns must be a 1-D int64 array"
+    n = len(t)
+    if set(batch.columns) != set(schema.names):
+        extra = sorted(set(batch.columns) - set(schema.names))
+        missing = sorted(set(schema.names) - set(batch.columns))
+        parts = [f"missing {missing}" if missing else "", f"undeclared {extra}" if extra else ""]
+        return "fields differ from the declared schema: " + ", ".join(p for p in parts if p)
     for f in schema.fields:
         col = batch.columns[f.name]
-        assert col.shape == (n, *f.shape), f"{f.name}: shape {col.shape} != {(n, *f.shape)}"
-        assert col.dtype == f.dtype, f"{f.name}: dtype {col.dtype} != {f.dtype}"
+        if not isinstance(col, np.ndarray):
+            return f"field '{f.name}' is a {type(col).__name__}, not a numpy array"
+        if col.shape[:1] != (n,):
+            return f"field '{f.name}' has {col.shape[0] if col.ndim else 0} rows, t_ns has {n}"
+        if col.shape[1:] != f.shape:
+            return f"field '{f.name}' has shape {col.shape[1:]} per row, declared {f.shape}"
+        if col.dtype.kind != f.dtype.kind:
+            return f"field '{f.name}' has dtype {col.dtype}, declared {f.dtype}"
         m = batch.present.get(f.name)
-        assert m is None or (m.dtype == bool and m.shape == (n,)), f"{f.name}: bad mask"
+        if m is not None and (m.dtype != bool or m.shape != (n,)):
+            return f"the mask of field '{f.name}' must be bool of shape ({n},)"
+    return None
+
+
+def check_batch(batch: Batch, schema: Schema) -> None:
+    """Raise ``AssertionError`` if ``batch`` does not match ``schema`` (for tests)."""
+    problem = batch_mismatch(batch, schema)
+    assert problem is None, problem

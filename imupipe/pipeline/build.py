@@ -76,6 +76,8 @@ def build_graph(spec: GraphSpec, registry: Registry | None = None) -> BuiltGraph
             nodes[node_id] = cls(params[node_id], ctx)
         except (ImupipeError, ValueError, OSError) as exc:
             problems.append(_node_diag(spec, n, exc))
+        except Exception as exc:  # a plugin bug: say where, not a traceback
+            problems.append(_plugin_bug(spec, n, "__init__()", exc))
 
     order = _topological_order(spec, cyclic)
     schemas = _negotiate(spec, nodes, order, edges_ok, problems)
@@ -188,6 +190,15 @@ def _node_diag(spec: GraphSpec, n: NodeSpec, exc: BaseException) -> Diagnostic:
     if isinstance(exc, OSError) and exc.filename:
         text = f"{text}: {exc.filename}"
     return spec.diag(pos, f"{_label(n)}: {text}")
+
+
+def _plugin_bug(spec: GraphSpec, n: NodeSpec, method: str, exc: BaseException) -> Diagnostic:
+    """An unexpected exception in a plugin's build-time method, as a positioned error
+    that names the plugin (``--debug`` is no help here: nothing ran yet)."""
+    return spec.diag(
+        n.plugin_pos if n.plugin_pos.line else n.pos,
+        f"{_label(n)}: plugin '{n.plugin}' failed in {method}: {type(exc).__name__}: {exc}",
+    )
 
 
 def _check_inputs(
@@ -318,6 +329,8 @@ def _negotiate(
                 schemas[node_id] = node.schema()
             except (ImupipeError, ValueError, OSError) as exc:
                 problems.append(_node_diag(spec, n, exc))
+            except Exception as exc:
+                problems.append(_plugin_bug(spec, n, "schema()", exc))
             continue
         ups = [(u, p) for u, p in n.inputs if u in schemas]
         if len(ups) != len(n.inputs):
@@ -338,6 +351,9 @@ def _negotiate(
             problems.append(spec.diag(pos, f"{_label(n)}: {message}"))
         except (ImupipeError, ValueError, OSError) as exc:
             problems.append(_node_diag(spec, n, exc))
+        except Exception as exc:
+            what = "negotiate()/output_schema()" if isinstance(node, Stage) else "accept()"
+            problems.append(_plugin_bug(spec, n, what, exc))
     return schemas
 
 

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from imupipe.algorithm.dcm import expected_samples
-from imupipe.errors import Interrupted, NodeError
-from imupipe.pipeline.batch import Batch
+from imupipe.errors import Interrupted, NodeError, SchemaMismatch
+from imupipe.pipeline.batch import Batch, batch_mismatch
 from imupipe.pipeline.build import BuiltGraph
 from imupipe.pipeline.plugin import Sink, Stage
 from imupipe.pipeline.progress import Progress
@@ -110,6 +110,7 @@ class Executor:
                     del streams[node_id]
                     self._end(node_id)
                     continue
+                self._check(node_id, batch)
                 if len(batch):
                     total += len(batch)
                     if self.progress is not None:
@@ -123,6 +124,7 @@ class Executor:
             if isinstance(node, Stage):
                 out = self._call(child_id, node.process, batch)
                 if out is not None and len(out):
+                    self._check(child_id, out)
                     self._push(child_id, out)
             elif isinstance(node, Sink):
                 self._call(child_id, node.write, batch, from_id)
@@ -136,8 +138,20 @@ class Executor:
             if isinstance(node, Stage):
                 out = self._call(child_id, node.finish)
                 if out is not None and len(out):
+                    self._check(child_id, out)
                     self._push(child_id, out)
                 self._end(child_id)
+
+    def _check(self, node_id: str, batch: Batch) -> None:
+        """A batch must match the schema its node declared at build time, so that a
+        plugin bug is reported at the plugin, not as a reshape error in a sink."""
+        if not isinstance(batch, Batch):
+            raise NodeError(node_id, TypeError(f"emitted a {type(batch).__name__}, not a Batch"))
+        problem = batch_mismatch(batch, self.graph.schemas[node_id])
+        if problem is not None:
+            raise NodeError(
+                node_id, SchemaMismatch(f"emitted a batch unlike its declared schema: {problem}")
+            )
 
     def _call(self, node_id: str, fn, *args):
         try:
