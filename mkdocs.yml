@@ -23,6 +23,19 @@ theme:
 hooks:
   - docs/gen_reference.py
 
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          options:
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: false
+            members_order: source
+            docstring_style: sphinx
+            filters: ["!^_"]
+
 exclude_docs: |
   *.py
   __pycache__/
@@ -60,3 +73,4 @@ nav:
   - Reference:
       - Graph: reference/graph.md
       - Command line: reference/cli.md
+      - Plugin API: reference/api.md

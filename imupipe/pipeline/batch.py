@@ -20,6 +20,15 @@ from imupipe.pipeline.schema import Schema
 
 @dataclass(frozen=True)
 class Batch:
+    """``t_ns`` (int64 nanoseconds, shape ``(n,)``) plus one array per field, shaped
+    ``(n, *field.shape)``, and optional presence masks (``present[name]``: bool ``(n,)``,
+    False where a row has no value).
+
+    Treat a batch as immutable: return a new one with :meth:`with_columns` (with
+    fan-out the same batch reaches several nodes). The executor checks every batch a
+    node emits against the schema the node declared, and names the node on a mismatch.
+    """
+
     t_ns: np.ndarray
     columns: Mapping[str, np.ndarray]
     present: Mapping[str, np.ndarray] = field(default_factory=dict)

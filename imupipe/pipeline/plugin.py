@@ -34,7 +34,8 @@ Kind = Literal["source", "stage", "sink"]
 
 @dataclass
 class NodeContext:
-    """What a node knows about its place in the graph."""
+    """What a node knows about its place in the graph: its id, the graph file and its
+    folder (relative paths resolve against it), and the ids of its inputs."""
 
     node_id: str
     graph_file: Path | None = None
@@ -43,6 +44,10 @@ class NodeContext:
 
     @property
     def log(self) -> logging.Logger:
+        """A logger named ``imupipe.node.<id>``. Warnings and errors are printed on
+        stderr; info and debug only with ``imupipe --debug`` (the CLI sets the level of
+        the ``imupipe`` logger). Use warnings for anything a user must know (lost data,
+        a fallback taken)."""
         return logging.getLogger(f"imupipe.node.{self.node_id}")
 
 
@@ -89,6 +94,10 @@ def require_fields(schema: Schema, needs: Mapping[str, tuple[str, ...]], plugin:
 
 
 class Source(Plugin):
+    """Yields batches in time order. Build step (``__init__``, :meth:`schema`: may read a
+    header, nothing more) and running state (:meth:`batches`) are kept apart, so
+    ``imupipe validate`` opens nothing for long."""
+
     kind: ClassVar[Kind] = "source"
 
     def input_paths(self) -> list[Path]:
@@ -135,6 +144,12 @@ class Stage(Plugin):
 
 
 class Sink(Plugin):
+    """Consumes batches from one or more inputs. :meth:`close` is called exactly once
+    whatever happens (success, error, Ctrl-C, SIGTERM) and must finish the output;
+    :meth:`abort` replaces it when the run failed and must leave no output (as
+    ``imupipe convert`` does). File sinks write to a temporary file and rename it on
+    success, so a failed run never replaces an earlier good output."""
+
     kind: ClassVar[Kind] = "sink"
     #: How many inputs the sink takes; None means any number (at least one).
     max_inputs: ClassVar[int | None] = None
