@@ -29,6 +29,25 @@ from imupipe.text import did_you_mean
 ENTRY_POINT_GROUP = "imupipe"
 KINDS: tuple[Kind, ...] = ("source", "stage", "sink")
 log = logging.getLogger("imupipe.registry")
+#: The built-in plugin modules, registered like entry points. An explicit list (as tox 4
+#: keeps its built-ins) so that a new built-in is one reviewed line and helper modules
+#: need no naming convention; ``tests/pipeline/test_registry.py`` checks it is complete.
+BUILTIN_MODULES: tuple[str, ...] = (
+    "imupipe.plugins.calibration",
+    "imupipe.plugins.console",
+    "imupipe.plugins.csvfile",
+    "imupipe.plugins.declination",
+    "imupipe.plugins.evaluate",
+    "imupipe.plugins.mcapfile",
+    "imupipe.plugins.orientation",
+    "imupipe.plugins.peers",
+    "imupipe.plugins.plot",
+    "imupipe.plugins.presets",
+    "imupipe.plugins.rosbag",
+    "imupipe.plugins.serialport",
+    "imupipe.plugins.trim",
+)
+
 #: Key of the load-error list in the ``origins`` map of :func:`make_plugin_manager`.
 LOAD_ERRORS = "load_errors"
 
@@ -150,12 +169,10 @@ def make_plugin_manager(*, entry_points: bool = True) -> tuple[pluggy.PluginMana
     Entry points that fail to import, or that ``IMUPIPE_DISABLE_PLUGINS`` names, are
     left out; why is kept in ``origins[LOAD_ERRORS]`` for :func:`build_registry`.
     """
-    from imupipe import plugins as builtins
-
     pm = pluggy.PluginManager(hookspecs.PROJECT)
     pm.add_hookspecs(hookspecs)
     origins: dict[Any, Any] = {LOAD_ERRORS: []}
-    for name in builtins.BUILTIN_MODULES:
+    for name in BUILTIN_MODULES:
         module = importlib.import_module(name)
         pm.register(module, name=name)
         origins[id(module)] = Origin("imupipe", __version__, name, True)

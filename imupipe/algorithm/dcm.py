@@ -42,11 +42,7 @@ Bad input (the kernel never raises on data and never writes NaN into a DCM):
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
-import importlib.util
 import math
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -60,7 +56,6 @@ __all__ = [
     "InitAccumulator",
     "ThesisState",
     "auto_backend",
-    "expected_samples",
     "initial_dcm",
     "jit_kernel",
     "numba_available",
@@ -93,117 +88,17 @@ _D2R = math.pi / 180.0  # the firmware's M_PI/180.0
 
 
 # --------------------------------------------------------------------------- backend
-
-
-def numba_available() -> bool:
-    """True if numba can be imported (without importing it)."""
-    try:
-        return importlib.util.find_spec("numba") is not None
-    except (ImportError, ValueError):  # e.g. sys.modules["numba"] = None
-        return False
-
-
-def resolve_backend(backend: str = "auto") -> str:
-    """``"auto"`` → ``"numba"`` if numba is installed and the environment variable
-    ``IMUPIPE_NO_NUMBA`` is unset/empty/``0``, else ``"python"``. ``"numba"`` and
-    ``"python"`` are taken as given (``"numba"`` raises ImportError if it is missing)."""
-    if backend == "python":
-        return "python"
-    if backend == "numba":
-        if not numba_available():
-            raise ImportError("backend='numba' was requested but numba is not installed")
-        return "numba"
-    if backend != "auto":
-        raise ValueError(f"backend must be 'auto', 'numba' or 'python', got {backend!r}")
-    if os.environ.get("IMUPIPE_NO_NUMBA", "").strip() not in ("", "0"):
-        return "python"
-    return "numba" if numba_available() else "python"
-
-
-#: Under ``backend="auto"``, streams shorter than this many samples run on the Python
-#: kernels unless numba is already running in the process. Starting numba (importing it
-#: and loading the cached machine code: about 1 s and 120 MB of memory) costs more than
-#: it saves on a short run; the numbers are identical either way.
-AUTO_NUMBA_MIN_SAMPLES = 50_000
-
-_JITTED: dict = {}
-
-
-def _jit(func):
-    """Compile ``func`` with numba on first use (``cache=True``; no fastmath, so IEEE
-    rounding is exactly that of the Python version)."""
-    compiled = _JITTED.get(func)
-    if compiled is None:
-        import numba
-
-        opts = {"nogil": True, "error_model": "numpy"}
-        try:
-            compiled = numba.njit(cache=True, **opts)(func)
-        except RuntimeError:
-            # No writable cache directory: numba tries __pycache__ beside the source and
-            # then the user's cache folder (both read-only, e.g. a system-wide install
-            # run by a user without a home). Cache in the temporary folder instead, or
-            # at worst compile in every process.
-            try:
-                numba.config.CACHE_DIR = _tmp_cache_dir()
-                compiled = numba.njit(cache=True, **opts)(func)
-            except (OSError, RuntimeError):
-                compiled = numba.njit(**opts)(func)
-        _JITTED[func] = compiled
-    return compiled
-
-
-def jit_kernel(func):
-    """The numba-compiled ``func`` (public name of :func:`_jit`, for the other modules)."""
-    return _jit(func)
-
-
-def numba_started() -> bool:
-    """True once a numba kernel was requested in this process (its start-up is paid)."""
-    return bool(_JITTED)
-
-
-_EXPECTED: contextvars.ContextVar[int | None] = contextvars.ContextVar(
-    "imupipe_expected_samples", default=None
+# The numba plumbing lives in imupipe._jit (below every layer); the names stay
+# importable from here for the kernels of this package.
+from imupipe._jit import (  # noqa: E402
+    AUTO_NUMBA_MIN_SAMPLES,
+    _jit,
+    auto_backend,
+    jit_kernel,
+    numba_available,
+    numba_started,
+    resolve_backend,
 )
-
-
-@contextlib.contextmanager
-def expected_samples(n: int | None):
-    """Within this block, :func:`auto_backend` takes ``n`` as the stream's expected
-    length (the executor sets it from the sources' ``total_hint()``)."""
-    token = _EXPECTED.set(n)
-    try:
-        yield
-    finally:
-        _EXPECTED.reset(token)
-
-
-def auto_backend(backend: str = "auto", *, expected: int | None = None, seen: int = 0) -> str:
-    """The backend for a stream: ``backend`` resolved as :func:`resolve_backend` does, but
-    ``"auto"`` keeps to ``"python"`` while the stream is short, i.e. while neither the
-    ``expected`` length (default: the one set by :func:`expected_samples`) nor the
-    samples ``seen`` so far (this batch included) reach :data:`AUTO_NUMBA_MIN_SAMPLES`,
-    unless numba already runs in this process. Both backends give identical numbers,
-    so a stream may switch between batches."""
-    which = resolve_backend(backend)
-    if backend != "auto" or which == "python" or numba_started():
-        return which
-    if expected is None:
-        expected = _EXPECTED.get()
-    if max(expected or 0, seen) >= AUTO_NUMBA_MIN_SAMPLES:
-        return "numba"
-    return "python"
-
-
-def _tmp_cache_dir() -> str:
-    import tempfile
-
-    uid = os.getuid() if hasattr(os, "getuid") else "user"
-    path = os.path.join(tempfile.gettempdir(), f"imupipe-numba-{uid}")
-    os.makedirs(path, mode=0o700, exist_ok=True)
-    return path
-
 
 # --------------------------------------------------------------------------- helpers
 

@@ -17,7 +17,6 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from imupipe.algorithm.dcm import expected_samples
 from imupipe.errors import Interrupted, NodeError, SchemaMismatch
 from imupipe.pipeline.batch import Batch, batch_mismatch
 from imupipe.pipeline.build import BuiltGraph
@@ -71,12 +70,14 @@ class Executor:
         start = time.perf_counter()
         error: BaseException | None = None
         try:
+            # Long streams get the numba kernels from the first batch, short ones never
+            # pay numba's start-up (``backend: auto``, see imupipe._jit).
+            expected = self._expected_samples()
+            for node in self.graph.nodes.values():
+                node.ctx.expected_samples = expected
             for node_id, sink in self.graph.sinks().items():
                 self._call(node_id, sink.open)
-            # Long streams get the numba kernels from the first batch, short ones never
-            # pay numba's start-up (``backend: auto``, see imupipe.algorithm.dcm).
-            with expected_samples(self._expected_samples()):
-                report.samples = self._pump()
+            report.samples = self._pump()
         except KeyboardInterrupt:
             report.interrupted = True
         except BaseException as exc:

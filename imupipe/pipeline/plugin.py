@@ -41,6 +41,9 @@ class NodeContext:
     graph_file: Path | None = None
     base_dir: Path = field(default_factory=Path.cwd)
     inputs: tuple[str, ...] = ()
+    #: the sources' announced length in samples (None: unknown), set by the executor
+    #: before the run starts; e.g. for ``imupipe._jit.auto_backend(expected=...)``
+    expected_samples: int | None = None
 
     @property
     def log(self) -> logging.Logger:

@@ -405,7 +405,8 @@ class CsvSink(Sink):
     def write(self, batch: Batch, input_id: str) -> None:
         assert self._out is not None
         self.rows += len(batch)
-        if auto_backend(seen=self.rows) == "numba" and RowBlock.supports(self.schema_out):
+        fast = auto_backend(expected=self.ctx.expected_samples, seen=self.rows) == "numba"
+        if fast and RowBlock.supports(self.schema_out):
             self._out.write(RowBlock(batch, self.schema_out).render)  # on the writer thread
         else:
             self._out.write(format_rows(batch, self.schema_out))

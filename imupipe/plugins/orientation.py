@@ -145,7 +145,7 @@ class Propagate(Stage):
     def process(self, batch: Batch) -> Batch:
         p = self.params
         self.seen += len(batch)
-        backend = auto_backend(p.backend, seen=self.seen)
+        backend = auto_backend(p.backend, expected=self.ctx.expected_samples, seen=self.seen)
         seed = None if self.state.initialised else as_float(batch, "dcm")
         if self.robust:
             dcm, self.state = propagate_robust(
@@ -211,7 +211,7 @@ class Angles(Stage):
         dcm = as_float(batch, "dcm")
         mask = orientation_mask(dcm)
         self.seen += len(batch)
-        backend = auto_backend(seen=self.seen)
+        backend = auto_backend(expected=self.ctx.expected_samples, seen=self.seen)
         cols: dict[str, np.ndarray] = {}
         for name, k, fn in (("angles", 1, formula1), ("angles2", 2, formula2)):
             if k in self.params.formulas:

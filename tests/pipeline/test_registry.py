@@ -67,13 +67,14 @@ def test_builtins_are_an_explicit_list_covering_every_plugin_module():
     import pkgutil
 
     import imupipe.plugins as builtins
+    from imupipe.registry import BUILTIN_MODULES
 
     with_hooks = set()
     for info in pkgutil.iter_modules(builtins.__path__):
         module = importlib.import_module(f"imupipe.plugins.{info.name}")
         if any(name.startswith("imupipe_") for name in vars(module)):
             with_hooks.add(module.__name__)
-    assert with_hooks == set(builtins.BUILTIN_MODULES)
+    assert with_hooks == set(BUILTIN_MODULES)
 
 
 @pytest.mark.parametrize("value", ["imupipe-hello", "IMUPIPE-HELLO", "*", "all", "x, imupipe-hello"])

@@ -1,0 +1,119 @@
+"""The numba plumbing, in one place: which backend runs, and compiling kernels.
+
+Every compiled kernel in imupipe (the thesis and robust propagation, the angles, the
+CSV and MCAP kernels) is compiled through :func:`jit_kernel`, and every "numba or
+pure Python?" decision goes through :func:`auto_backend`. This module sits below every
+other layer (it imports nothing of imupipe), so the formats and the engine need not
+import the thesis module to reach it.
+
+The one line that decides when a run starts numba is :data:`AUTO_NUMBA_MIN_SAMPLES`:
+starting numba costs about 1 s (import, cached machine code) and pays off only on
+long streams; both backends give identical numbers.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+
+__all__ = [
+    "AUTO_NUMBA_MIN_SAMPLES",
+    "auto_backend",
+    "jit_kernel",
+    "numba_available",
+    "numba_started",
+    "resolve_backend",
+]
+
+
+def numba_available() -> bool:
+    """True if numba can be imported (without importing it)."""
+    try:
+        return importlib.util.find_spec("numba") is not None
+    except (ImportError, ValueError):  # e.g. sys.modules["numba"] = None
+        return False
+
+
+def resolve_backend(backend: str = "auto") -> str:
+    """``"auto"`` → ``"numba"`` if numba is installed and the environment variable
+    ``IMUPIPE_NO_NUMBA`` is unset/empty/``0``, else ``"python"``. ``"numba"`` and
+    ``"python"`` are taken as given (``"numba"`` raises ImportError if it is missing)."""
+    if backend == "python":
+        return "python"
+    if backend == "numba":
+        if not numba_available():
+            raise ImportError("backend='numba' was requested but numba is not installed")
+        return "numba"
+    if backend != "auto":
+        raise ValueError(f"backend must be 'auto', 'numba' or 'python', got {backend!r}")
+    if os.environ.get("IMUPIPE_NO_NUMBA", "").strip() not in ("", "0"):
+        return "python"
+    return "numba" if numba_available() else "python"
+
+
+#: Under ``backend="auto"``, streams shorter than this many samples run on the Python
+#: kernels unless numba is already running in the process. Starting numba (importing it
+#: and loading the cached machine code: about 1 s and 120 MB of memory) costs more than
+#: it saves on a short run; the numbers are identical either way.
+AUTO_NUMBA_MIN_SAMPLES = 50_000
+
+_JITTED: dict = {}
+
+
+def _jit(func):
+    """Compile ``func`` with numba on first use (``cache=True``; no fastmath, so IEEE
+    rounding is exactly that of the Python version)."""
+    compiled = _JITTED.get(func)
+    if compiled is None:
+        import numba
+
+        opts = {"nogil": True, "error_model": "numpy"}
+        try:
+            compiled = numba.njit(cache=True, **opts)(func)
+        except RuntimeError:
+            # No writable cache directory: numba tries __pycache__ beside the source and
+            # then the user's cache folder (both read-only, e.g. a system-wide install
+            # run by a user without a home). Cache in the temporary folder instead, or
+            # at worst compile in every process.
+            try:
+                numba.config.CACHE_DIR = _tmp_cache_dir()
+                compiled = numba.njit(cache=True, **opts)(func)
+            except (OSError, RuntimeError):
+                compiled = numba.njit(**opts)(func)
+        _JITTED[func] = compiled
+    return compiled
+
+
+def jit_kernel(func):
+    """The numba-compiled ``func`` (public name of :func:`_jit`, for the other modules)."""
+    return _jit(func)
+
+
+def numba_started() -> bool:
+    """True once a numba kernel was requested in this process (its start-up is paid)."""
+    return bool(_JITTED)
+
+
+def auto_backend(backend: str = "auto", *, expected: int | None = None, seen: int = 0) -> str:
+    """The backend for a stream: ``backend`` resolved as :func:`resolve_backend` does, but
+    ``"auto"`` keeps to ``"python"`` while the stream is short, i.e. while neither the
+    ``expected`` length (a node passes ``self.ctx.expected_samples``, which the executor
+    fills from the sources' ``total_hint()``) nor the samples ``seen`` so far (this batch
+    included) reach :data:`AUTO_NUMBA_MIN_SAMPLES`, unless numba already runs in this
+    process. Both backends give identical numbers, so a stream may switch between
+    batches."""
+    which = resolve_backend(backend)
+    if backend != "auto" or which == "python" or numba_started():
+        return which
+    if max(expected or 0, seen) >= AUTO_NUMBA_MIN_SAMPLES:
+        return "numba"
+    return "python"
+
+
+def _tmp_cache_dir() -> str:
+    import tempfile
+
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    path = os.path.join(tempfile.gettempdir(), f"imupipe-numba-{uid}")
+    os.makedirs(path, mode=0o700, exist_ok=True)
+    return path
