@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import subprocess
 import sys
+import traceback
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -20,7 +24,8 @@ def data_dir() -> Path:
 def run_cli(
     *args: str, cwd: Path | None = None, input: str | None = None, timeout: float = 120
 ) -> subprocess.CompletedProcess:
-    """Run the real ``imupipe`` command line in a subprocess."""
+    """Run the real ``imupipe`` command line in a subprocess (for what needs a process of
+    its own: signals, the console script, start-up)."""
     return subprocess.run(
         [sys.executable, "-m", "imupipe", *args],
         cwd=cwd,
@@ -31,6 +36,42 @@ def run_cli(
     )
 
 
+@dataclass
+class CliResult:
+    """What a test needs of a finished command, as ``subprocess.CompletedProcess`` has it."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def run_cli_in_process(
+    *args: str | Path, cwd: Path | None = None, input: str | None = None, timeout: float = 120
+) -> CliResult:
+    """Run ``imupipe ARGS`` in this process with Typer's CliRunner: the same app, parsing
+    and exit codes as the console script, without a new interpreter per test. An
+    exception that escapes the app is printed as the real command would (a traceback on
+    stderr, exit 1), so tests that assert "no traceback" still see one."""
+    from typer.testing import CliRunner
+
+    from imupipe.cli.app import app
+
+    del timeout  # in-process: the test's own time limit applies
+    old = Path.cwd()
+    with contextlib.ExitStack() as stack:
+        if cwd is not None:
+            os.chdir(cwd)
+            stack.callback(os.chdir, old)
+        result = CliRunner().invoke(app, [str(a) for a in args], input=input)
+    stderr = result.stderr
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        exc = result.exception
+        stderr += "Traceback (most recent call last):\n" + "".join(
+            traceback.format_exception(type(exc), exc, exc.__traceback__)
+        )
+    return CliResult(result.exit_code, result.stdout, stderr)
+
+
 @pytest.fixture
 def cli():
-    return run_cli
+    return run_cli_in_process

@@ -47,10 +47,10 @@ class NodeContext:
 
     @property
     def log(self) -> logging.Logger:
-        """A logger named ``imupipe.node.<id>``. Warnings and errors are printed on
-        stderr; info and debug only with ``imupipe --debug`` (the CLI sets the level of
-        the ``imupipe`` logger). Use warnings for anything a user must know (lost data,
-        a fallback taken)."""
+        """A logger named ``imupipe.node.<id>``. The CLI prints info, warnings and errors
+        on stderr, and debug messages only with ``imupipe --debug`` (it sets the level
+        of the ``imupipe`` logger). Use a warning for anything a user must know (lost
+        data, a fallback taken), info for a one-line summary, debug for details."""
         return logging.getLogger(f"imupipe.node.{self.node_id}")
 
 
