@@ -52,6 +52,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .kernel_steps import write_dcm
+
 __all__ = [
     "AUTO_NUMBA_MIN_SAMPLES",
     "COUNTER_NAMES",
@@ -135,6 +137,10 @@ def _jit(func):
     compiled = _JITTED.get(func)
     if compiled is None:
         import numba
+
+        from .kernel_steps import register_jitables
+
+        register_jitables()
 
         opts = {"nogil": True, "error_model": "numpy"}
         try:
@@ -580,16 +586,7 @@ def _thesis_loop(t, g, a, m, start, n, st, pt, cnt, out, wg, wa, wm, gscale, gap
         if not ok:
             cnt[6] += 1
         cnt[0] += 1
-        o = 9 * i
-        out[o] = i0x
-        out[o + 1] = j0x
-        out[o + 2] = k0x
-        out[o + 3] = i0y
-        out[o + 4] = j0y
-        out[o + 5] = k0y
-        out[o + 6] = i0z
-        out[o + 7] = j0z
-        out[o + 8] = k0z
+        write_dcm(out, 9 * i, i0x, i0y, i0z, j0x, j0y, j0z, k0x, k0y, k0z)
     st[0] = i0x
     st[1] = i0y
     st[2] = i0z

@@ -1,54 +1,57 @@
-"""Robust DCM mode: the thesis DCM idea (algorithm.md §4.4), done right.
+"""Robust DCM mode: the thesis DCM idea (algorithm.md §4.4) with what the best filters do.
 
 Same state and conventions as the thesis kernel (:mod:`.dcm`): the DCM's columns I, J, K
 are world north, west, up (NWU) in body axes, ``v_body = DCM · v_world``, the gyro is the
 physical body rate (right-handed, rad/s) and the kernel applies the kinematic minus
-itself, so :func:`~.angles.formula1` gives roll, pitch and yaw (clockwise heading, east
-positive) exactly as in thesis mode. What changes (each fixes a weakness listed in
-algorithm.md §4.4):
+itself, so :func:`~.angles.formula1` gives roll, pitch and yaw exactly as in thesis mode.
+The ideas come from VQF (D. Laidig, T. Seel, "VQF: Highly accurate IMU orientation
+estimation with bias estimation and magnetic disturbance rejection", Information Fusion
+91, 2023) and are done in the DCM's terms (docs/accuracy.md says which and why):
 
-1. **Rate-independent gains.** Corrections are first-order filters with time constants in
-   seconds (``tau_acc_s``, ``tau_mag_s``): each step removes the fraction
-   ``1 − exp(−dt/τ)`` of the measured error, whatever the sample rate. Just after DCM0
-   the fraction is at least ``dt/(t + dt)`` (``t`` = time since the start of the init
-   window): a running mean of the measured directions, so the start-up converges in a
-   few samples without a special case.
-2. **Exact rotation.** The gyro step rotates I and K by ``−(ω − b)·dt`` with Rodrigues'
-   formula (no first-order error at 25 rad/s); the correction is a second exact rotation
-   computed against the *predicted* state (predict, then correct), so the measurement
-   and the state it is compared with belong to the same instant.
-3. **Separated corrections.** The accelerometer corrects only the inclination (rotation
-   about ``K × K_meas``, by the exact angle); the magnetometer corrects only the heading
-   (rotation about K by the angle between I and the horizontal part of the field
-   projected with the *estimated* up), so a magnetic disturbance never tilts the
-   estimate and accelerometer noise never enters the heading.
-4. **Re-orthonormalisation** every step: ``K ← K/|K|``, ``I ← normalise(I − (I·K)K)``,
-   ``J = K × I``.
-5. **Gyro bias estimation.** At rest (the deviation of gyro and accel from their
-   low-passed values below thresholds for ``rest_min_s``, and ``|ω̄|`` below
-   ``bias_clip_rad_s``) the bias is the low-passed gyro (``rest_bias_tau_s``; the first
-   rest starts from the low-passed gyro itself). In motion the bias low-passes the
-   correction rate (the correction rotation of the step divided by ``dt``, body axes)
-   with time constant ``bias_tau_s``: an integral term, since an uncorrected bias makes
-   the corrections settle at exactly that rate (inclination axes from the
-   accelerometer, the vertical one from the magnetometer). The bias is clipped to
-   ``±bias_clip_rad_s`` per axis.
-6. **Disturbance gating.** The accelerometer weight falls linearly from 1 to 0 as
-   ``| |a|/g − 1 |`` goes from ``acc_accept`` to ``acc_reject`` (``g`` = ``gravity`` or
-   learnt: the mean ``|a|`` of the init window, refined at rest within the accepted
-   band, so a sustained acceleration is not learnt as gravity). The magnetometer weight
-   falls likewise with the relative deviation of the (lightly low-passed) ``|m|`` from its
-   reference and of the dip angle from its reference. The references are the init
-   window's mean norm and dip, followed slowly (``mag_ref_tau_s``) while the field is
-   accepted; a field rejected for more than ``mag_new_field_s`` becomes the new
-   reference (a permanent change of environment is eventually accepted).
-7. **Trust the gyro when turning fast.** Both weights are also multiplied by
-   ``min(1, (ω_ref/|ω − b|)²)`` (``acc_rate_ref_rad_s``, ``mag_rate_ref_rad_s``): the
-   accelerometer's error from centripetal acceleration grows with ``|ω|²``, and the
-   heading error from a magnetometer that lags the gyro by a few milliseconds (common:
-   slower output rate, filtering) grows with ``|ω|``, while the gyro is at its most
-   reliable over short, fast motions. On BROAD's fast-rotation trial this matters most
-   (see docs/accuracy.md).
+1. **Exact gyro step.** I and K (and the accelerometer filter's state, below) turn by
+   ``−(ω − b)·dt`` with Rodrigues' formula: no first-order error at 25 rad/s.
+2. **Accelerometer low-passed in an almost-inertial frame.** The raw specific force
+   (not its direction) goes through a second-order Butterworth low-pass (time constant
+   ``tau_acc_s``) whose state vectors turn with the gyro step, i.e. the filter runs in
+   the gyro's strapdown frame. Linear accelerations of a motion that comes back
+   (translation, shaking, tapping) integrate to a velocity change, which the filter
+   averages out, where a filter of the accelerometer's *direction* in body axes is
+   pulled by them. K is then turned (about ``K × y``, by the exact angle) onto the
+   filter output ``y``: the inclination correction. Until ``tau_acc_s`` has passed
+   (start, or after a gap) the filter is a running mean, so the start-up converges
+   without a special gain.
+3. **Accelerometer gating with a recovery rule.** The filter input is the measurement
+   only as far as ``| |a|/g − 1 |`` allows (full weight up to ``acc_accept``, none from
+   ``acc_reject``, linear between; otherwise the gravity the state predicts, ``K·g``),
+   so a sustained acceleration that changes ``|a|`` is not taken for gravity. A weight
+   below one for longer than ``acc_max_reject_s`` (accumulated, decaying while
+   accepted) ends the gating: the state must then be wrong. ``g`` is ``gravity`` or
+   learnt (mean ``|a|`` of the init window, refined at rest).
+4. **Heading from the magnetometer, rejecting disturbed fields** (VQF's rule). The
+   heading error (angle between I and the horizontal part of the field) is removed with
+   time constant ``tau_mag_s``; the correction turns about K only, so a magnetic
+   disturbance never tilts the estimate. The norm and dip of the field (low-passed,
+   ``mag_lp_tau_s``) are compared with references learnt while the field is accepted
+   (``mag_ref_tau_s``): a relative norm deviation over ``mag_norm_th`` or a dip
+   deviation over ``mag_dip_th_deg`` marks the field disturbed; it is undisturbed again
+   after ``mag_min_undisturbed_s`` within the bounds. While disturbed the correction is
+   off for at most ``mag_max_reject_s`` (then divided by ``mag_reject_factor``; the
+   rejection time decays ``mag_reject_factor`` times faster than it builds). A new
+   field that stays consistent for ``mag_new_s`` of motion (faster than
+   ``mag_new_min_rate_rad_s``) becomes the reference: a permanent change of
+   environment, or a magnet attached to the body, is accepted.
+5. **Gyro bias.** At rest (gyro and accel deviations from their low-passes below
+   thresholds for ``rest_min_s``) the bias follows the low-passed gyro. Optionally
+   (``bias_tau_s``, off by default) it also low-passes the inclination correction rate
+   in motion (clipped to ``±bias_clip_rad_s`` per axis), an integral term: an
+   uncorrected bias makes the corrections settle at exactly that rate.
+6. **6D variant.** ``use_mag=False`` (or no magnetometer input): inclination only, the
+   heading is the gyro's (free).
+7. **Re-orthonormalisation** every step (:func:`~.kernel_steps.orthonormalise`).
+
+All gains are time constants in seconds, evaluated from each sample's ``dt`` (to 0.1 µs),
+so the filter behaves the same at any sample rate and across rate changes. After a gap
+(``dt > max_gap_s``) the gyro step is skipped and the start-up convergence restarts.
 
 Resumable: :class:`RobustState` carries everything between batches and every operation is
 done sample by sample in stream order, so any batch split gives bit-identical results.
@@ -56,8 +59,8 @@ Two backends, ``numba`` (a compiled loop, ``cache=True``, compiled on first use)
 ``python``, evaluate the same scalar code and give identical numbers.
 
 Bad input never raises: a non-finite/zero accel or mag skips its correction, a
-non-finite gyro skips the gyro step, ``dt ≤ 0`` holds the state, ``dt > max_gap_s``
-skips the gyro step and restarts the fast start-up convergence; see :data:`COUNTER_NAMES`.
+non-finite gyro skips the gyro step, ``dt ≤ 0`` holds the state; see
+:data:`COUNTER_NAMES`.
 """
 
 from __future__ import annotations
@@ -69,6 +72,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .dcm import InitAccumulator, _jit, resolve_backend
+from .kernel_steps import jitable, orthonormalise, rodrigues, rotation_axis, write_dcm
 
 __all__ = [
     "COUNTER_NAMES",
@@ -83,14 +87,14 @@ __all__ = [
 COUNTER_NAMES = (
     "samples",  # samples propagated (rows after DCM0)
     "bad_accel",  # accel NaN/inf/zero: no inclination correction
-    "bad_mag",  # mag NaN/inf/zero or parallel to up: no heading correction
+    "bad_mag",  # mag NaN/inf/zero or parallel to up: no heading correction (9D only)
     "bad_gyro",  # gyro NaN/inf: no gyro step
     "non_positive_dt",  # dt <= 0: state held
     "gaps",  # dt > max_gap_s: no gyro step, start-up convergence restarted
     "rejected",  # update not finite: previous state held
     "accel_gated",  # valid accel with weight 0 (|a| far from g)
-    "mag_gated",  # valid mag with weight 0 (norm or dip far from the reference)
-    "mag_new_field",  # times a long-rejected field became the new reference
+    "mag_gated",  # valid mag while the field counts as disturbed
+    "mag_new_field",  # times a new field became the reference
     "rest",  # samples detected at rest (bias learnt from the gyro)
 )
 
@@ -102,35 +106,65 @@ class RobustParams:
     Attributes
     ----------
     tau_acc_s
-        Time constant of the inclination (accelerometer) correction. Longer: less
-        sensitive to linear acceleration, slower to remove gyro drift.
+        Time constant of the accelerometer low-pass in the strapdown frame (second-order
+        Butterworth, as VQF). Longer: less sensitive to linear acceleration, slower to
+        remove gyro drift.
     tau_mag_s
-        Time constant of the heading (magnetometer) correction.
+        Time constant of the heading (magnetometer) correction (chosen by leave-one-out
+        on BROAD, docs/accuracy.md; VQF uses 9 s: a gyro worse than BROAD's wants less).
+    use_mag
+        False: 6D (no magnetometer; inclination only, heading from the gyro alone).
     gravity
         ``|accel|`` at rest in the accel's unit (1.0 for g, 9.80665 for m/s², …). None:
         learnt as the mean ``|accel|`` of the init window, refined at rest.
     acc_accept, acc_reject
-        Accelerometer gating on ``d = | |a|/g − 1 |``: full weight for ``d ≤ acc_accept``,
-        none for ``d ≥ acc_reject``, linear in between.
-    mag_norm_accept, mag_norm_reject
-        Magnetometer gating on the relative deviation of ``|m|`` from its reference.
-    mag_dip_accept_deg, mag_dip_reject_deg
-        Magnetometer gating on the deviation of the dip angle (between the field and the
-        estimated horizontal plane) from its reference, degrees. The magnetometer weight
-        is the product of the two ramps.
+        Accelerometer gating on the sustained non-gravitational acceleration
+        ``d = |ā − g·K| / g`` (``ā``: the accel low-passed in the strapdown frame with
+        ``acc_gate_tau_s``): full weight for ``d ≤ acc_accept``, none for
+        ``d ≥ acc_reject``, linear in between. None (default): no gating; on BROAD
+        it costs accuracy (docs/accuracy.md): leaving samples out of the low-pass biases
+        its average.
+    acc_gate_tau_s
+        Time constant of that short low-pass: accelerations that reverse faster (shaking,
+        tapping, back-and-forth translation) average out and are not gated.
+    acc_max_reject_s
+        Gating ends after this much (weighted) rejection time; it builds while the
+        weight is below one and decays while it is one.
+    mag_norm_th
+        The field is disturbed when its norm deviates from the reference by more than
+        this fraction.
+    mag_dip_th_deg
+        … or its dip angle (between the field and the estimated horizontal plane) by more
+        than this, degrees.
     mag_lp_tau_s
-        Low-pass time constant of the norm and dip used for gating (sensor noise).
+        Low-pass time constant of the norm and dip used for the disturbance test.
     mag_ref_tau_s
-        The norm and dip references follow accepted measurements with this time constant.
-    mag_new_field_s
-        A field rejected for longer than this becomes the new reference.
+        The norm and dip references follow undisturbed measurements with this time
+        constant.
+    mag_min_undisturbed_s
+        A disturbed field counts as undisturbed again after this long within the bounds.
+    mag_max_reject_s
+        Longest time the heading correction is off while disturbed; after it, the
+        correction runs at ``1/mag_reject_factor`` of its gain.
+    mag_reject_factor
+        Gain divisor after ``mag_max_reject_s``; also how much faster the rejection time
+        decays than it builds.
+    mag_new_s
+        A new field (consistent norm and dip) seen for this long while turning faster
+        than ``mag_new_min_rate_rad_s`` becomes the reference.
+    mag_new_min_rate_rad_s
+        Smallest low-passed angular rate at which a new field gathers acceptance time.
+    mag_rate_ref_rad_s
+        Angular rate above which the heading gain falls as ``(ref/|ω − b|)²`` (a
+        magnetometer that lags the gyro errs in proportion to the rate); None: off.
     bias_tau_s
-        Motion bias estimation: time constant with which the bias follows the correction
-        rate (None or ``inf``: off). Keep it well above ``4·tau_acc_s`` (a
-        well-damped loop).
+        Motion bias estimation: time constant with which the bias follows the
+        inclination correction rate (None or ``inf``: off, the default: on BROAD, whose
+        bias is learnt at rest, it costs accuracy; for streams without rest phases try
+        100–300 s). Keep it well above ``tau_acc_s``.
     bias_clip_rad_s
-        Largest bias (per axis) that is estimated; also the largest low-passed rate that
-        still counts as rest.
+        Largest bias (per axis) that is estimated, largest correction rate fed to the
+        bias, and largest low-passed rate that still counts as rest.
     rest_gyro_rad_s
         Rest: largest ``|ω − ω̄|`` (deviation from the low-passed gyro).
     rest_acc
@@ -142,9 +176,6 @@ class RobustParams:
     rest_bias_tau_s
         At rest, bias (and learnt gravity) follow the gyro (``|a|``) with this time
         constant.
-    acc_rate_ref_rad_s, mag_rate_ref_rad_s
-        Angular rate above which the accelerometer / magnetometer weight falls as
-        ``(ref/|ω − b|)²`` (None: no rate weighting).
     init_samples
         DCM init window (thesis ``dcm_init``): DCM0 from the summed accel and mag of the
         first samples (:func:`~.dcm.initial_dcm`), emitted on the last of them.
@@ -154,26 +185,30 @@ class RobustParams:
     """
 
     tau_acc_s: float = 3.0
-    tau_mag_s: float = 9.0
+    tau_mag_s: float = 45.0
+    use_mag: bool = True
     gravity: float | None = None
-    acc_accept: float = 0.05
-    acc_reject: float = 0.25
-    mag_norm_accept: float = 0.05
-    mag_norm_reject: float = 0.15
-    mag_dip_accept_deg: float = 5.0
-    mag_dip_reject_deg: float = 15.0
+    acc_accept: float | None = None
+    acc_reject: float = 0.2
+    acc_max_reject_s: float = 10.0
+    acc_gate_tau_s: float = 1.0
+    mag_norm_th: float = 0.1
+    mag_dip_th_deg: float = 10.0
     mag_lp_tau_s: float = 0.05
     mag_ref_tau_s: float = 20.0
-    mag_new_field_s: float = 30.0
-    bias_tau_s: float | None = 120.0
+    mag_min_undisturbed_s: float = 0.5
+    mag_max_reject_s: float = 60.0
+    mag_reject_factor: float = 2.0
+    mag_new_s: float = 20.0
+    mag_new_min_rate_rad_s: float = math.radians(20.0)
+    mag_rate_ref_rad_s: float | None = None
+    bias_tau_s: float | None = None
     bias_clip_rad_s: float = math.radians(2.0)
     rest_gyro_rad_s: float = math.radians(2.0)
     rest_acc: float = 0.05
     rest_min_s: float = 1.5
     rest_lp_tau_s: float = 0.5
     rest_bias_tau_s: float = 2.0
-    acc_rate_ref_rad_s: float | None = 1.0
-    mag_rate_ref_rad_s: float | None = 0.5
     init_samples: int = 20
     max_gap_s: float | None = 1.0
 
@@ -187,21 +222,28 @@ class RobustParams:
             if not ok:
                 raise ValueError(f"RobustParams.{name} must be > 0, got {v!r}")
 
-        for name in ("tau_acc_s", "tau_mag_s", "mag_lp_tau_s", "mag_ref_tau_s",
-                     "mag_new_field_s", "bias_clip_rad_s", "rest_gyro_rad_s", "rest_acc",
-                     "rest_lp_tau_s", "rest_bias_tau_s"):  # fmt: skip
+        for name in ("tau_acc_s", "tau_mag_s", "acc_max_reject_s", "acc_gate_tau_s", "mag_norm_th",
+                     "mag_dip_th_deg", "mag_lp_tau_s", "mag_ref_tau_s",
+                     "mag_min_undisturbed_s", "mag_max_reject_s", "mag_new_s",
+                     "mag_new_min_rate_rad_s", "bias_clip_rad_s", "rest_gyro_rad_s",
+                     "rest_acc", "rest_min_s", "rest_lp_tau_s", "rest_bias_tau_s"):  # fmt: skip
             pos(name)
-        pos("rest_min_s")
         pos("gravity", allow_none=True)
         pos("bias_tau_s", allow_none=True, allow_inf=True)
         pos("max_gap_s", allow_none=True)
-        pos("acc_rate_ref_rad_s", allow_none=True, allow_inf=True)
         pos("mag_rate_ref_rad_s", allow_none=True, allow_inf=True)
-        for lo, hi in (("acc_accept", "acc_reject"), ("mag_norm_accept", "mag_norm_reject"),
-                       ("mag_dip_accept_deg", "mag_dip_reject_deg")):  # fmt: skip
-            a, b = getattr(self, lo), getattr(self, hi)
-            if not (0 <= a < b and math.isfinite(b)):
-                raise ValueError(f"RobustParams: need 0 <= {lo} < {hi}, got {a!r}, {b!r}")
+        if not (isinstance(self.mag_reject_factor, (int, float)) and self.mag_reject_factor >= 1
+                and math.isfinite(self.mag_reject_factor)):  # fmt: skip
+            raise ValueError(
+                f"RobustParams.mag_reject_factor must be >= 1, got {self.mag_reject_factor!r}"
+            )
+        if not isinstance(self.use_mag, bool):
+            raise ValueError(f"RobustParams.use_mag must be a bool, got {self.use_mag!r}")
+        a, b = self.acc_accept, self.acc_reject
+        if a is not None and not (0 <= a < b and math.isfinite(b)):
+            raise ValueError(
+                f"RobustParams: need 0 <= acc_accept < acc_reject, got {a!r}, {b!r}"
+            )
         if int(self.init_samples) != self.init_samples or self.init_samples < 1:
             raise ValueError(f"RobustParams.init_samples must be >= 1, got {self.init_samples!r}")
 
@@ -219,37 +261,53 @@ _GLP = 9  # low-passed gyro for rest detection (3)
 _ALP = 12  # low-passed accel for rest detection (3)
 _LPOK = 15  # 1 once the rest low-passes are seeded
 _REST_T = 16  # time the rest conditions have held
-_T_SINCE = 17  # time since the start of (re)initialisation, for the start-up gain
+_T_SINCE = 17  # time since the start of (re)initialisation, for the start-up gains
 _G_REF = 18  # gravity reference |a|
 _MN_REF = 19  # mag norm reference
 _MD_REF = 20  # mag dip reference (rad)
 _MN_LP = 21  # low-passed mag norm
 _MD_LP = 22  # low-passed mag dip
 _MLPOK = 23  # 1 once the mag low-passes are seeded
-_M_REJ_T = 24  # time the field has been rejected
+_M_REJ_T = 24  # rejection time of the heading correction
 _BOK = 25  # 1 once the bias has been seeded at a first rest
-_NSTATE = 26
+_S0 = 26  # accel low-pass state 1 (3), strapdown frame in body axes (running mean at start)
+_S1 = 29  # accel low-pass state 2 (3)
+_M_UND_T = 32  # time the field has been within the bounds
+_M_DIST = 33  # 1 while the field counts as disturbed
+_MC_N = 34  # candidate (new field) norm
+_MC_D = 35  # candidate dip
+_MC_T = 36  # candidate acceptance time
+_A_REJ_T = 37  # accelerometer rejection time
+_LP_ON = 38  # 1 once the accel low-pass left its running-mean start-up
+_S2 = 39  # short accel low-pass for the gating (3), strapdown frame in body axes
+_NSTATE = 42
 
 # parameter vector
-(_P_TA, _P_TM, _P_GFIX, _P_AACC, _P_AREJ, _P_MNACC, _P_MNREJ, _P_MDACC, _P_MDREJ, _P_MLPT,
- _P_MREFT, _P_MNEW, _P_KI, _P_BCLIP, _P_RG, _P_RA, _P_RMIN, _P_RLPT, _P_RBT, _P_WRA,
- _P_WRM, _NPARAM) = range(22)  # fmt: skip
+(_P_TA, _P_TM, _P_MAG, _P_GFIX, _P_AACC, _P_AREJ, _P_AMAX, _P_ASUS, _P_MNTH, _P_MDTH, _P_MLPT,
+ _P_MREFT, _P_MUND, _P_MMAX, _P_MFAC, _P_MNEW, _P_MNEWR, _P_WRM, _P_KI, _P_BCLIP, _P_RG,
+ _P_RA, _P_RMIN, _P_RLPT, _P_RBT, _NPARAM) = range(26)  # fmt: skip
 
 
 def _param_vector(p: RobustParams) -> list[float]:
     v = [0.0] * _NPARAM
     v[_P_TA] = float(p.tau_acc_s)
     v[_P_TM] = float(p.tau_mag_s)
+    v[_P_MAG] = 1.0 if p.use_mag else 0.0
     v[_P_GFIX] = 1.0 if p.gravity is not None else 0.0
-    v[_P_AACC] = float(p.acc_accept)
+    v[_P_AACC] = -1.0 if p.acc_accept is None else float(p.acc_accept)
     v[_P_AREJ] = float(p.acc_reject)
-    v[_P_MNACC] = float(p.mag_norm_accept)
-    v[_P_MNREJ] = float(p.mag_norm_reject)
-    v[_P_MDACC] = math.radians(p.mag_dip_accept_deg)
-    v[_P_MDREJ] = math.radians(p.mag_dip_reject_deg)
+    v[_P_AMAX] = float(p.acc_max_reject_s)
+    v[_P_ASUS] = float(p.acc_gate_tau_s)
+    v[_P_MNTH] = float(p.mag_norm_th)
+    v[_P_MDTH] = math.radians(p.mag_dip_th_deg)
     v[_P_MLPT] = float(p.mag_lp_tau_s)
     v[_P_MREFT] = float(p.mag_ref_tau_s)
-    v[_P_MNEW] = float(p.mag_new_field_s)
+    v[_P_MUND] = float(p.mag_min_undisturbed_s)
+    v[_P_MMAX] = float(p.mag_max_reject_s)
+    v[_P_MFAC] = float(p.mag_reject_factor)
+    v[_P_MNEW] = float(p.mag_new_s)
+    v[_P_MNEWR] = float(p.mag_new_min_rate_rad_s)
+    v[_P_WRM] = math.inf if p.mag_rate_ref_rad_s is None else float(p.mag_rate_ref_rad_s)
     bt = p.bias_tau_s
     v[_P_KI] = 0.0 if bt is None or bt == math.inf else 1.0 / float(bt)
     v[_P_BCLIP] = float(p.bias_clip_rad_s)
@@ -258,8 +316,6 @@ def _param_vector(p: RobustParams) -> list[float]:
     v[_P_RMIN] = float(p.rest_min_s)
     v[_P_RLPT] = float(p.rest_lp_tau_s)
     v[_P_RBT] = float(p.rest_bias_tau_s)
-    v[_P_WRA] = math.inf if p.acc_rate_ref_rad_s is None else float(p.acc_rate_ref_rad_s)
-    v[_P_WRM] = math.inf if p.mag_rate_ref_rad_s is None else float(p.mag_rate_ref_rad_s)
     return v
 
 
@@ -284,6 +340,7 @@ class RobustState:
     norm_sums: list[float] = field(default_factory=lambda: [0.0, 0.0])  # Σ|a|, Σ|m|
     norm_counts: list[int] = field(default_factory=lambda: [0, 0])
     first_t_ns: int | None = None
+    accel_only: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])  # 6D init
 
     @property
     def initialised(self) -> bool:
@@ -333,7 +390,383 @@ class RobustState:
             list(self.norm_sums),
             list(self.norm_counts),
             self.first_t_ns,
+            list(self.accel_only),
         )
+
+
+
+
+# --------------------------------------------------------------------------- kernel steps
+# Each step is a plain function on scalars and the flat state ``st`` (a list on the
+# Python backend, an array under numba; :func:`~.kernel_steps.jitable` lets the compiled
+# loop call them). ``cnt`` indices follow COUNTER_NAMES.
+
+
+@jitable
+def _ramp(d, lo, hi):
+    """1 for ``d ≤ lo``, 0 for ``d ≥ hi``, linear between."""
+    if d <= lo:
+        return 1.0
+    if d >= hi:
+        return 0.0
+    return (hi - d) / (hi - lo)
+
+
+@jitable
+def _gains(p, dt):
+    """The per-step constants for a time step ``dt``: the Butterworth coefficients
+    ``b0, a1, a2`` of the accelerometer low-pass (VQF's ``filterCoeffs``; ``b1 = 2·b0``,
+    ``b2 = b0``) and the first-order fractions ``1 − exp(−dt/τ)`` of the heading
+    correction, the rest low-passes, the rest bias, the mag low-pass and the mag
+    references."""
+    fc = math.sqrt(2.0) / (2.0 * math.pi) / p[_P_TA]
+    c = math.tan(math.pi * fc * dt)
+    d = c * c + math.sqrt(2.0) * c + 1.0
+    b0 = c * c / d
+    a1 = 2.0 * (c * c - 1.0) / d
+    a2 = (1.0 - math.sqrt(2.0) * c + c * c) / d
+    fm = 1.0 - math.exp(-dt / p[_P_TM])
+    f_rest = 1.0 - math.exp(-dt / p[_P_RLPT])
+    f_rb = 1.0 - math.exp(-dt / p[_P_RBT])
+    f_mlp = 1.0 - math.exp(-dt / p[_P_MLPT])
+    f_mref = 1.0 - math.exp(-dt / p[_P_MREFT])
+    f_gate = 1.0 - math.exp(-dt / p[_P_ASUS])
+    return b0, a1, a2, fm, f_rest, f_rb, f_mlp, f_mref, f_gate
+
+
+@jitable
+def _finite3(x, y, z):
+    return math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+
+
+@jitable
+def _time_step(dns, gap_ns, st, cnt):
+    """``(dt, gyro_step)`` of a sample: ``dt ≤ 0`` holds the state. A gap holds it too
+    (no gyro step, and a time step that long means nothing to the filters) and restarts
+    the start-up convergence and the rest timer: the next sample starts afresh."""
+    if dns <= 0:
+        cnt[4] += 1
+        return 0.0, False
+    if dns > gap_ns:
+        cnt[5] += 1
+        st[_T_SINCE] = 0.0
+        st[_LP_ON] = 0.0
+        st[_REST_T] = 0.0
+        return 0.0, False
+    return dns / 1e9, True
+
+
+@jitable
+def _rest_step(st, cnt, p, dt, f_rest, f_rb, gx, gy, gz, ax, ay, az, an2, bx, by, bz):
+    """Rest detection (gyro and accel close to their low-passes for ``rest_min_s``) and
+    the bias at rest. Returns ``(at_rest, bias)``."""
+    if st[_LPOK] == 0.0:
+        st[_GLP] = gx
+        st[_GLP + 1] = gy
+        st[_GLP + 2] = gz
+        st[_ALP] = ax
+        st[_ALP + 1] = ay
+        st[_ALP + 2] = az
+        st[_LPOK] = 1.0
+    else:
+        st[_GLP] = st[_GLP] + f_rest * (gx - st[_GLP])
+        st[_GLP + 1] = st[_GLP + 1] + f_rest * (gy - st[_GLP + 1])
+        st[_GLP + 2] = st[_GLP + 2] + f_rest * (gz - st[_GLP + 2])
+        st[_ALP] = st[_ALP] + f_rest * (ax - st[_ALP])
+        st[_ALP + 1] = st[_ALP + 1] + f_rest * (ay - st[_ALP + 1])
+        st[_ALP + 2] = st[_ALP + 2] + f_rest * (az - st[_ALP + 2])
+    dgx = gx - st[_GLP]
+    dgy = gy - st[_GLP + 1]
+    dgz = gz - st[_GLP + 2]
+    dax = ax - st[_ALP]
+    day = ay - st[_ALP + 1]
+    daz = az - st[_ALP + 2]
+    gref = st[_G_REF]
+    r_g = p[_P_RG]
+    r_a = p[_P_RA] * gref
+    b_clip = p[_P_BCLIP]
+    still = (
+        dgx * dgx + dgy * dgy + dgz * dgz < r_g * r_g
+        and dax * dax + day * day + daz * daz < r_a * r_a
+        and abs(st[_GLP]) < b_clip
+        and abs(st[_GLP + 1]) < b_clip
+        and abs(st[_GLP + 2]) < b_clip
+    )
+    st[_REST_T] = st[_REST_T] + dt if still else 0.0
+    if st[_REST_T] < p[_P_RMIN]:
+        return False, bx, by, bz
+    cnt[10] += 1
+    if st[_BOK] == 0.0:  # first rest: start from the low-passed gyro
+        bx = st[_GLP]
+        by = st[_GLP + 1]
+        bz = st[_GLP + 2]
+        st[_BOK] = 1.0
+    bx = bx + f_rb * (gx - bx)
+    by = by + f_rb * (gy - by)
+    bz = bz + f_rb * (gz - bz)
+    if p[_P_GFIX] == 0.0:  # refine gravity, within the accepted band only
+        an = math.sqrt(an2)
+        if abs(an / gref - 1.0) <= p[_P_RA]:
+            st[_G_REF] = gref + f_rb * (an - gref)
+    return True, bx, by, bz
+
+
+@jitable
+def _gyro_step(st, cnt, dt, wx, wy, wz, ix, iy, iz, kx, ky, kz):
+    """Predict: the world vectors I, K and the accelerometer filter's state (all in body
+    axes) turn by ``−ω·dt`` (exact rotation). Returns the new I, K (unchanged, counted
+    as ``rejected``, if the step is not finite)."""
+    ux, uy, uz, c, s, omc = rotation_axis(-wx * dt, -wy * dt, -wz * dt)
+    nix, niy, niz = rodrigues(ux, uy, uz, c, s, omc, ix, iy, iz)
+    nkx, nky, nkz = rodrigues(ux, uy, uz, c, s, omc, kx, ky, kz)
+    if not (_finite3(nix, niy, niz) and _finite3(nkx, nky, nkz)):
+        cnt[6] += 1
+        return ix, iy, iz, kx, ky, kz
+    for o in (_S0, _S1, _S2):
+        vx, vy, vz = rodrigues(ux, uy, uz, c, s, omc, st[o], st[o + 1], st[o + 2])
+        st[o] = vx
+        st[o + 1] = vy
+        st[o + 2] = vz
+    return nix, niy, niz, nkx, nky, nkz
+
+
+@jitable
+def _accel_weight(st, cnt, p, dt, f_gate, ax, ay, az, kx, ky, kz):
+    """Gating weight of the accelerometer from the sustained non-gravitational
+    acceleration (short strapdown-frame low-pass minus ``g·K``, relative to g), with the
+    recovery rule (rejection time over ``acc_max_reject_s`` ends the gating)."""
+    st[_S2] = st[_S2] + f_gate * (ax - st[_S2])
+    st[_S2 + 1] = st[_S2 + 1] + f_gate * (ay - st[_S2 + 1])
+    st[_S2 + 2] = st[_S2 + 2] + f_gate * (az - st[_S2 + 2])
+    gref = st[_G_REF]
+    dx = st[_S2] - gref * kx
+    dy = st[_S2 + 1] - gref * ky
+    dz = st[_S2 + 2] - gref * kz
+    w = _ramp(math.sqrt(dx * dx + dy * dy + dz * dz) / gref, p[_P_AACC], p[_P_AREJ])
+    if w < 1.0:
+        st[_A_REJ_T] = st[_A_REJ_T] + (1.0 - w) * dt
+        if st[_A_REJ_T] > p[_P_AMAX]:
+            w = 1.0
+    elif st[_A_REJ_T] > 0.0:
+        st[_A_REJ_T] = max(st[_A_REJ_T] - dt, 0.0)
+    if w == 0.0:
+        cnt[7] += 1
+    return w
+
+
+@jitable
+def _hold_lowpass(st, w, b0, a2, px, py, pz):
+    """Gating: pull the low-pass state towards the steady state of the predicted gravity
+    ``p`` by ``1 − w``, so that a rejected stretch leaves no momentum in the filter (at
+    ``w = 0`` its output is ``p``: the inclination is the gyro's)."""
+    q = 1.0 - w
+    s0 = 1.0 - b0
+    s1 = b0 - a2
+    st[_S0] = st[_S0] + q * (s0 * px - st[_S0])
+    st[_S0 + 1] = st[_S0 + 1] + q * (s0 * py - st[_S0 + 1])
+    st[_S0 + 2] = st[_S0 + 2] + q * (s0 * pz - st[_S0 + 2])
+    st[_S1] = st[_S1] + q * (s1 * px - st[_S1])
+    st[_S1 + 1] = st[_S1 + 1] + q * (s1 * py - st[_S1 + 1])
+    st[_S1 + 2] = st[_S1 + 2] + q * (s1 * pz - st[_S1 + 2])
+
+
+@jitable
+def _accel_lowpass(st, p, dt, b0, a1, a2, xx, xy, xz):
+    """One step of the strapdown-frame accelerometer low-pass; returns its output.
+    Running mean until ``tau_acc_s`` has passed since the (re)start, then the
+    second-order Butterworth started in the steady state of that mean (VQF's
+    ``filterVec``)."""
+    if st[_LP_ON] == 0.0:
+        f = dt / st[_T_SINCE] if st[_T_SINCE] > dt else 1.0
+        yx = st[_S0] + f * (xx - st[_S0])
+        yy = st[_S0 + 1] + f * (xy - st[_S0 + 1])
+        yz = st[_S0 + 2] + f * (xz - st[_S0 + 2])
+        if st[_T_SINCE] >= p[_P_TA]:
+            st[_LP_ON] = 1.0
+            s0 = 1.0 - b0
+            s1 = b0 - a2
+            st[_S0] = s0 * yx
+            st[_S0 + 1] = s0 * yy
+            st[_S0 + 2] = s0 * yz
+            st[_S1] = s1 * yx
+            st[_S1 + 1] = s1 * yy
+            st[_S1 + 2] = s1 * yz
+        else:
+            st[_S0] = yx
+            st[_S0 + 1] = yy
+            st[_S0 + 2] = yz
+        return yx, yy, yz
+    b1 = 2.0 * b0
+    yx = b0 * xx + st[_S0]
+    yy = b0 * xy + st[_S0 + 1]
+    yz = b0 * xz + st[_S0 + 2]
+    st[_S0] = b1 * xx - a1 * yx + st[_S1]
+    st[_S0 + 1] = b1 * xy - a1 * yy + st[_S1 + 1]
+    st[_S0 + 2] = b1 * xz - a1 * yz + st[_S1 + 2]
+    st[_S1] = b0 * xx - a2 * yx
+    st[_S1 + 1] = b0 * xy - a2 * yy
+    st[_S1 + 2] = b0 * xz - a2 * yz
+    return yx, yy, yz
+
+
+@jitable
+def _tilt_correction(ix, iy, iz, kx, ky, kz, yx, yy, yz):
+    """Turn the frame so that K lies along ``y`` (about ``K × y``, by the exact angle).
+    Returns the rotation vector (body axes) and the new I, K."""
+    n2 = yx * yx + yy * yy + yz * yz
+    if not (n2 > 0.0 and math.isfinite(n2)):
+        return 0.0, 0.0, 0.0, ix, iy, iz, kx, ky, kz
+    s = 1.0 / math.sqrt(n2)
+    k1x = s * yx
+    k1y = s * yy
+    k1z = s * yz
+    cx = ky * k1z - kz * k1y
+    cy = kz * k1x - kx * k1z
+    cz = kx * k1y - ky * k1x
+    sn = math.sqrt(cx * cx + cy * cy + cz * cz)
+    if not sn > 0.0:
+        return 0.0, 0.0, 0.0, ix, iy, iz, kx, ky, kz
+    q = math.atan2(sn, kx * k1x + ky * k1y + kz * k1z) / sn
+    rx = q * cx
+    ry = q * cy
+    rz = q * cz
+    ux, uy, uz, c, s, omc = rotation_axis(rx, ry, rz)
+    nix, niy, niz = rodrigues(ux, uy, uz, c, s, omc, ix, iy, iz)
+    return rx, ry, rz, nix, niy, niz, k1x, k1y, k1z
+
+
+@jitable
+def _inclination_step(st, cnt, p, dt, b0, a1, a2, f_gate, ax, ay, az, ix, iy, iz, kx, ky,
+                      kz):  # fmt: skip
+    """The accelerometer's part: the (gated) specific force into the strapdown-frame
+    low-pass, then K onto its output. Returns ``(weight, rotation vector, I, K)``."""
+    wa = 1.0
+    if p[_P_AACC] >= 0.0:
+        wa = _accel_weight(st, cnt, p, dt, f_gate, ax, ay, az, kx, ky, kz)
+    gref = st[_G_REF]
+    xx = gref * kx + wa * (ax - gref * kx)
+    xy = gref * ky + wa * (ay - gref * ky)
+    xz = gref * kz + wa * (az - gref * kz)
+    if wa < 1.0 and st[_LP_ON] != 0.0:
+        _hold_lowpass(st, wa, b0, a2, gref * kx, gref * ky, gref * kz)
+    yx, yy, yz = _accel_lowpass(st, p, dt, b0, a1, a2, xx, xy, xz)
+    rx, ry, rz, ix, iy, iz, kx, ky, kz = _tilt_correction(ix, iy, iz, kx, ky, kz, yx, yy, yz)
+    return wa, rx, ry, rz, ix, iy, iz, kx, ky, kz
+
+
+@jitable
+def _mag_disturbance(st, cnt, p, dt, f_mlp, f_mref, mnorm, dip):
+    """VQF's magnetic disturbance rule on the low-passed norm and dip. Returns the
+    heading gain factor: 1 undisturbed, 0 while rejected, ``1/mag_reject_factor`` after
+    ``mag_max_reject_s`` of rejection."""
+    if st[_MLPOK] == 0.0:
+        st[_MN_LP] = mnorm
+        st[_MD_LP] = dip
+        st[_MLPOK] = 1.0
+    else:
+        st[_MN_LP] = st[_MN_LP] + f_mlp * (mnorm - st[_MN_LP])
+        st[_MD_LP] = st[_MD_LP] + f_mlp * (dip - st[_MD_LP])
+    ln = st[_MN_LP]
+    ld = st[_MD_LP]
+    th_n = p[_P_MNTH]
+    th_d = p[_P_MDTH]
+    if abs(ln - st[_MN_REF]) < th_n * st[_MN_REF] and abs(ld - st[_MD_REF]) < th_d:
+        st[_M_UND_T] = st[_M_UND_T] + dt
+        if st[_M_UND_T] >= p[_P_MUND]:
+            st[_M_DIST] = 0.0
+            st[_MN_REF] = st[_MN_REF] + f_mref * (ln - st[_MN_REF])
+            st[_MD_REF] = st[_MD_REF] + f_mref * (ld - st[_MD_REF])
+    else:
+        st[_M_UND_T] = 0.0
+        st[_M_DIST] = 1.0
+    # a new field, consistent while the sensor turns, becomes the reference
+    if abs(ln - st[_MC_N]) < th_n * st[_MC_N] and abs(ld - st[_MC_D]) < th_d:
+        wx = st[_GLP]
+        wy = st[_GLP + 1]
+        wz = st[_GLP + 2]
+        if wx * wx + wy * wy + wz * wz >= p[_P_MNEWR] * p[_P_MNEWR]:
+            st[_MC_T] = st[_MC_T] + dt
+        st[_MC_N] = st[_MC_N] + f_mref * (ln - st[_MC_N])
+        st[_MC_D] = st[_MC_D] + f_mref * (ld - st[_MC_D])
+        if st[_M_DIST] != 0.0 and st[_MC_T] >= p[_P_MNEW]:
+            st[_MN_REF] = st[_MC_N]
+            st[_MD_REF] = st[_MC_D]
+            st[_M_DIST] = 0.0
+            st[_M_UND_T] = p[_P_MUND]
+            cnt[9] += 1
+    else:
+        st[_MC_T] = 0.0
+        st[_MC_N] = ln
+        st[_MC_D] = ld
+    fac = p[_P_MFAC]
+    if st[_M_DIST] != 0.0:
+        cnt[8] += 1
+        if st[_M_REJ_T] <= p[_P_MMAX]:
+            st[_M_REJ_T] = st[_M_REJ_T] + dt
+            return 0.0
+        return 1.0 / fac
+    st[_M_REJ_T] = max(st[_M_REJ_T] - fac * dt, 0.0)
+    return 1.0
+
+
+@jitable
+def _heading_error(mx, my, mz, mn2, ix, iy, iz, kx, ky, kz):
+    """``(ok, |m|, dip, error)``: the field's norm, its dip below the estimated
+    horizontal plane, and the angle about K from I to the field's horizontal part."""
+    mnorm = math.sqrt(mn2)
+    s = 1.0 / mnorm
+    mnx = s * mx
+    mny = s * my
+    mnz = s * mz
+    sk = min(1.0, max(-1.0, mnx * kx + mny * ky + mnz * kz))
+    hx = mnx - sk * kx
+    hy = mny - sk * ky
+    hz = mnz - sk * kz
+    if not hx * hx + hy * hy + hz * hz > 1e-12:
+        return False, mnorm, 0.0, 0.0
+    cx = iy * hz - iz * hy
+    cy = iz * hx - ix * hz
+    cz = ix * hy - iy * hx
+    em = math.atan2(cx * kx + cy * ky + cz * kz, ix * hx + iy * hy + iz * hz)
+    return True, mnorm, -math.asin(sk), em
+
+
+@jitable
+def _heading_step(st, cnt, p, dt, fm0, f_mlp, f_mref, mx, my, mz, mn2, rate2, ix, iy, iz, kx,
+                  ky, kz):  # fmt: skip
+    """Heading correction: turn I about K by a fraction of the heading error; the
+    fraction is ``1 − exp(−dt/tau_mag)`` times the disturbance factor (and the rate
+    weight ``(ref/|ω|)²``; ``rate2`` = ``|ω − b|²``, inf when unknown), at least the
+    running-mean gain of the start-up. Returns ``(ok, weight, I)``."""
+    ok, mnorm, dip, em = _heading_error(mx, my, mz, mn2, ix, iy, iz, kx, ky, kz)
+    if not ok:
+        return False, 0.0, ix, iy, iz
+    wm = _mag_disturbance(st, cnt, p, dt, f_mlp, f_mref, mnorm, dip)
+    wr_m = p[_P_WRM]
+    if rate2 > wr_m * wr_m and rate2 < math.inf:
+        wm = wm * (wr_m * wr_m / rate2)
+    fm = wm * fm0
+    su = dt / st[_T_SINCE]
+    if wm > 0.0 and su > fm:  # start-up: running mean of the heading error
+        fm = su
+    hm = fm * em
+    ux, uy, uz, c, s, omc = rotation_axis(hm * kx, hm * ky, hm * kz)
+    ix, iy, iz = rodrigues(ux, uy, uz, c, s, omc, ix, iy, iz)
+    return True, wm, ix, iy, iz
+
+
+@jitable
+def _motion_bias(p, dt, bx, by, bz, rx, ry, rz):
+    """Bias in motion: an excess bias ``β − b`` turns the estimate by ``−(β − b)·dt``, so
+    the correction rate ``r/dt`` that undoes it converges to ``β − b``: the bias follows
+    it (rate clipped per axis, bias clipped per axis)."""
+    ki = p[_P_KI]
+    lim = p[_P_BCLIP]
+    rl = lim * dt
+    bx = bx + ki * min(rl, max(-rl, rx))
+    by = by + ki * min(rl, max(-rl, ry))
+    bz = bz + ki * min(rl, max(-rl, rz))
+    return min(lim, max(-lim, bx)), min(lim, max(-lim, by)), min(lim, max(-lim, bz))
 
 
 # --------------------------------------------------------------------------- kernel
@@ -341,35 +774,18 @@ class RobustState:
 
 def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa_out, wm_out,
                  rest_out):  # fmt: skip
-    """The robust recursion, one sample at a time.
+    """The robust recursion, one sample at a time: rest and bias at rest, gyro
+    prediction, accelerometer low-pass and inclination correction, magnetometer
+    disturbance test and heading correction, bias in motion, re-orthonormalisation,
+    write-out.
 
     Plain Python on flat sequences (``g[3*i + c]``, ``out[9*i + 3*r + c]``): run as is on
     lists (``python`` backend) or compiled by numba on arrays (``numba``); both perform
     the same IEEE operations in the same order. ``st`` (float state), ``pt``
     ([prev_t_ns]) and ``cnt`` (counters) are updated in place.
     """
-    tau_a = p[0]
-    tau_m = p[1]
-    g_fixed = p[2] != 0.0
-    a_acc = p[3]
-    a_rej = p[4]
-    mn_acc = p[5]
-    mn_rej = p[6]
-    md_acc = p[7]
-    md_rej = p[8]
-    m_lp_tau = p[9]
-    m_ref_tau = p[10]
-    m_new_t = p[11]
-    ki = p[12]
-    b_clip = p[13]
-    r_g = p[14]
-    r_a = p[15]
-    r_min = p[16]
-    r_lp_tau = p[17]
-    r_b_tau = p[18]
-    wr_a = p[19]
-    wr_m = p[20]
-
+    use_mag = p[_P_MAG] != 0.0
+    ki = p[_P_KI]
     ix = st[0]
     iy = st[1]
     iz = st[2]
@@ -380,27 +796,18 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
     by = st[7]
     bz = st[8]
     tp = pt[0]
+    dq_c = -1
+    b0, a1, a2, fm0, f_rest, f_rb, f_mlp, f_mref, f_gate = _gains(p, 1e-3)
     for i in range(start, n):
         b3 = 3 * i
         ti = t[i]
         dns = ti - tp
         tp = ti
-        dt = 0.0
-        gyro_step = True
-        if dns <= 0:
-            cnt[4] += 1
-            gyro_step = False
-        elif dns > gap_ns:
-            cnt[5] += 1
-            gyro_step = False
-            st[_T_SINCE] = 0.0  # restart the start-up convergence
-            st[_REST_T] = 0.0
-        else:
-            dt = dns / 1e9
+        dt, gyro_step = _time_step(dns, gap_ns, st, cnt)
         gx = g[b3]
         gy = g[b3 + 1]
         gz = g[b3 + 2]
-        gyro_ok = math.isfinite(gx) and math.isfinite(gy) and math.isfinite(gz)
+        gyro_ok = _finite3(gx, gy, gz)
         if not gyro_ok:
             cnt[3] += 1
         ax = a[b3]
@@ -414,301 +821,47 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
         my = m[b3 + 1]
         mz = m[b3 + 2]
         mn2 = mx * mx + my * my + mz * mz
-        mag_ok = mn2 > 0.0 and math.isfinite(mn2)
-
+        mag_ok = use_mag and mn2 > 0.0 and math.isfinite(mn2)
         wa = 0.0
         wm = 0.0
         at_rest = False
         if dt > 0.0:
-            # ---------------- rest detection and bias at rest
+            dq = (dns + 50) // 100  # the gains for dt to 0.1 us (cached)
+            if dq != dq_c:
+                dq_c = dq
+                # (the bilinear transform holds for dt well below 2·tau_acc)
+                dtg = min(dq * 1e-7, p[_P_TA])
+                b0, a1, a2, fm0, f_rest, f_rb, f_mlp, f_mref, f_gate = _gains(p, dtg)
+            st[_T_SINCE] = st[_T_SINCE] + dt
             if gyro_ok and acc_ok:
-                if st[_LPOK] == 0.0:
-                    st[_GLP] = gx
-                    st[_GLP + 1] = gy
-                    st[_GLP + 2] = gz
-                    st[_ALP] = ax
-                    st[_ALP + 1] = ay
-                    st[_ALP + 2] = az
-                    st[_LPOK] = 1.0
-                else:
-                    f = 1.0 - math.exp(-dt / r_lp_tau)
-                    st[_GLP] = st[_GLP] + f * (gx - st[_GLP])
-                    st[_GLP + 1] = st[_GLP + 1] + f * (gy - st[_GLP + 1])
-                    st[_GLP + 2] = st[_GLP + 2] + f * (gz - st[_GLP + 2])
-                    st[_ALP] = st[_ALP] + f * (ax - st[_ALP])
-                    st[_ALP + 1] = st[_ALP + 1] + f * (ay - st[_ALP + 1])
-                    st[_ALP + 2] = st[_ALP + 2] + f * (az - st[_ALP + 2])
-                dgx = gx - st[_GLP]
-                dgy = gy - st[_GLP + 1]
-                dgz = gz - st[_GLP + 2]
-                dax = ax - st[_ALP]
-                day = ay - st[_ALP + 1]
-                daz = az - st[_ALP + 2]
-                gref = st[_G_REF]
-                still = (
-                    dgx * dgx + dgy * dgy + dgz * dgz < r_g * r_g
-                    and dax * dax + day * day + daz * daz < (r_a * gref) * (r_a * gref)
-                    and abs(st[_GLP]) < b_clip
-                    and abs(st[_GLP + 1]) < b_clip
-                    and abs(st[_GLP + 2]) < b_clip
-                )
-                if still:
-                    st[_REST_T] = st[_REST_T] + dt
-                else:
-                    st[_REST_T] = 0.0
-                if st[_REST_T] >= r_min:
-                    at_rest = True
-                    cnt[10] += 1
-                    if st[_BOK] == 0.0:  # first rest: start from the low-passed gyro
-                        bx = st[_GLP]
-                        by = st[_GLP + 1]
-                        bz = st[_GLP + 2]
-                        st[_BOK] = 1.0
-                    f = 1.0 - math.exp(-dt / r_b_tau)
-                    bx = bx + f * (gx - bx)
-                    by = by + f * (gy - by)
-                    bz = bz + f * (gz - bz)
-                    if not g_fixed:  # refine gravity, within the accepted band only
-                        an = math.sqrt(an2)
-                        if abs(an / gref - 1.0) <= a_acc:
-                            st[_G_REF] = gref + f * (an - gref)
+                at_rest, bx, by, bz = _rest_step(st, cnt, p, dt, f_rest, f_rb, gx, gy, gz,
+                                                 ax, ay, az, an2, bx, by, bz)  # fmt: skip
             else:
                 st[_REST_T] = 0.0
-            # ---------------- gyro prediction: world vectors turn by -(w - b) dt (Rodrigues)
             if gyro_step and gyro_ok:
-                rx = -(gx - bx) * dt
-                ry = -(gy - by) * dt
-                rz = -(gz - bz) * dt
-                th2 = rx * rx + ry * ry + rz * rz
-                if th2 > 0.0:
-                    th = math.sqrt(th2)
-                    ux = rx / th
-                    uy = ry / th
-                    uz = rz / th
-                    c = math.cos(th)
-                    s = math.sin(th)
-                    omc = 1.0 - c
-                    d = ux * ix + uy * iy + uz * iz
-                    cx = uy * iz - uz * iy
-                    cy = uz * ix - ux * iz
-                    cz = ux * iy - uy * ix
-                    nix = ix * c + cx * s + ux * d * omc
-                    niy = iy * c + cy * s + uy * d * omc
-                    niz = iz * c + cz * s + uz * d * omc
-                    d = ux * kx + uy * ky + uz * kz
-                    cx = uy * kz - uz * ky
-                    cy = uz * kx - ux * kz
-                    cz = ux * ky - uy * kx
-                    nkx = kx * c + cx * s + ux * d * omc
-                    nky = ky * c + cy * s + uy * d * omc
-                    nkz = kz * c + cz * s + uz * d * omc
-                    if (math.isfinite(nix) and math.isfinite(niy) and math.isfinite(niz)
-                            and math.isfinite(nkx) and math.isfinite(nky)
-                            and math.isfinite(nkz)):  # fmt: skip
-                        ix = nix
-                        iy = niy
-                        iz = niz
-                        kx = nkx
-                        ky = nky
-                        kz = nkz
-                    else:
-                        cnt[6] += 1
-            # ---------------- angular-rate weights (gyro trusted during fast motion)
-            wra = 1.0
-            wrm = 1.0
-            if gyro_ok:
-                wx = gx - bx
-                wy = gy - by
-                wz = gz - bz
-                rate = math.sqrt(wx * wx + wy * wy + wz * wz)
-                if rate > wr_a:
-                    q = wr_a / rate
-                    wra = q * q
-                if rate > wr_m:
-                    q = wr_m / rate
-                    wrm = q * q
-            # ---------------- gains (rate independent; start-up running mean)
-            tsn = st[_T_SINCE] + dt
-            st[_T_SINCE] = tsn
-            su = dt / tsn
-            fa = 1.0 - math.exp(-dt / tau_a)
-            if su > fa:
-                fa = su
-            fm = 1.0 - math.exp(-dt / tau_m)
-            if su > fm:
-                fm = su
-            # ---------------- inclination error from the accelerometer
-            eax = 0.0
-            eay = 0.0
-            eaz = 0.0
+                ix, iy, iz, kx, ky, kz = _gyro_step(st, cnt, dt, gx - bx, gy - by, gz - bz,
+                                                    ix, iy, iz, kx, ky, kz)  # fmt: skip
+            # inclination: low-pass of the (gated) accel in the strapdown frame
+            rx = 0.0
+            ry = 0.0
+            rz = 0.0
             if acc_ok:
-                an = math.sqrt(an2)
-                gref = st[_G_REF]
-                dev = abs(an / gref - 1.0)
-                if dev <= a_acc:
-                    wa = wra
-                elif dev < a_rej:
-                    wa = wra * (a_rej - dev) / (a_rej - a_acc)
-                if wa == 0.0:
-                    cnt[7] += 1
-                if wa > 0.0:
-                    s = 1.0 / an
-                    k1x = s * ax
-                    k1y = s * ay
-                    k1z = s * az
-                    cx = ky * k1z - kz * k1y
-                    cy = kz * k1x - kx * k1z
-                    cz = kx * k1y - ky * k1x
-                    sn = math.sqrt(cx * cx + cy * cy + cz * cz)
-                    if sn > 0.0:
-                        ang = math.atan2(sn, kx * k1x + ky * k1y + kz * k1z)
-                        s = ang / sn
-                        eax = s * cx
-                        eay = s * cy
-                        eaz = s * cz
-            # ---------------- heading error from the magnetometer
-            em = 0.0
+                wa, rx, ry, rz, ix, iy, iz, kx, ky, kz = _inclination_step(
+                    st, cnt, p, dt, b0, a1, a2, f_gate, ax, ay, az, ix, iy, iz, kx, ky, kz
+                )
+            # heading: magnetometer, disturbance rejected
             if mag_ok:
-                mnorm = math.sqrt(mn2)
-                s = 1.0 / mnorm
-                mnx = s * mx
-                mny = s * my
-                mnz = s * mz
-                sk = mnx * kx + mny * ky + mnz * kz
-                if sk > 1.0:
-                    sk = 1.0
-                elif sk < -1.0:
-                    sk = -1.0
-                dip = -math.asin(sk)
-                hx = mnx - sk * kx
-                hy = mny - sk * ky
-                hz = mnz - sk * kz
-                hn2 = hx * hx + hy * hy + hz * hz
-                if hn2 > 1e-12:
-                    # gating on low-passed norm and dip
-                    if st[_MLPOK] == 0.0:
-                        st[_MN_LP] = mnorm
-                        st[_MD_LP] = dip
-                        st[_MLPOK] = 1.0
-                    else:
-                        f = 1.0 - math.exp(-dt / m_lp_tau)
-                        st[_MN_LP] = st[_MN_LP] + f * (mnorm - st[_MN_LP])
-                        st[_MD_LP] = st[_MD_LP] + f * (dip - st[_MD_LP])
-                    dn = abs(st[_MN_LP] / st[_MN_REF] - 1.0)
-                    dd = abs(st[_MD_LP] - st[_MD_REF])
-                    w1 = 0.0
-                    if dn <= mn_acc:
-                        w1 = 1.0
-                    elif dn < mn_rej:
-                        w1 = (mn_rej - dn) / (mn_rej - mn_acc)
-                    w2 = 0.0
-                    if dd <= md_acc:
-                        w2 = 1.0
-                    elif dd < md_rej:
-                        w2 = (md_rej - dd) / (md_rej - md_acc)
-                    wm = w1 * w2
-                    if wm > 0.0:
-                        st[_M_REJ_T] = 0.0
-                        f = wm * (1.0 - math.exp(-dt / m_ref_tau))
-                        wm = wm * wrm
-                        st[_MN_REF] = st[_MN_REF] + f * (st[_MN_LP] - st[_MN_REF])
-                        st[_MD_REF] = st[_MD_REF] + f * (st[_MD_LP] - st[_MD_REF])
-                        s = 1.0 / math.sqrt(hn2)
-                        i1x = s * hx
-                        i1y = s * hy
-                        i1z = s * hz
-                        cx = iy * i1z - iz * i1y
-                        cy = iz * i1x - ix * i1z
-                        cz = ix * i1y - iy * i1x
-                        em = math.atan2(cx * kx + cy * ky + cz * kz,
-                                        ix * i1x + iy * i1y + iz * i1z)  # fmt: skip
-                    else:
-                        cnt[8] += 1
-                        st[_M_REJ_T] = st[_M_REJ_T] + dt
-                        if st[_M_REJ_T] > m_new_t:
-                            st[_MN_REF] = st[_MN_LP]
-                            st[_MD_REF] = st[_MD_LP]
-                            st[_M_REJ_T] = 0.0
-                            cnt[9] += 1
-                else:
-                    mag_ok = False
-            if not mag_ok:
-                cnt[2] += 1
-            # ---------------- correction: one exact rotation of the predicted frame
-            eax = wa * eax
-            eay = wa * eay
-            eaz = wa * eaz
-            emx = wm * em * kx
-            emy = wm * em * ky
-            emz = wm * em * kz
-            rx = fa * eax + fm * emx
-            ry = fa * eay + fm * emy
-            rz = fa * eaz + fm * emz
-            th2 = rx * rx + ry * ry + rz * rz
-            if th2 > 0.0:
-                th = math.sqrt(th2)
-                ux = rx / th
-                uy = ry / th
-                uz = rz / th
-                c = math.cos(th)
-                s = math.sin(th)
-                omc = 1.0 - c
-                d = ux * ix + uy * iy + uz * iz
-                cx = uy * iz - uz * iy
-                cy = uz * ix - ux * iz
-                cz = ux * iy - uy * ix
-                nix = ix * c + cx * s + ux * d * omc
-                niy = iy * c + cy * s + uy * d * omc
-                niz = iz * c + cz * s + uz * d * omc
-                d = ux * kx + uy * ky + uz * kz
-                cx = uy * kz - uz * ky
-                cy = uz * kx - ux * kz
-                cz = ux * ky - uy * kx
-                kx = kx * c + cx * s + ux * d * omc
-                ky = ky * c + cy * s + uy * d * omc
-                kz = kz * c + cz * s + uz * d * omc
-                ix = nix
-                iy = niy
-                iz = niz
-            # ---------------- bias in motion: low-pass of the correction rate
-            # (an excess gyro bias β − b turns the estimate by −(β − b)·dt, so the
-            # correction rate r/dt that undoes it converges to β − b: b follows it)
-            if ki > 0.0 and not at_rest and su < fa and su < fm and gyro_ok:
-                bx = bx + ki * rx
-                by = by + ki * ry
-                bz = bz + ki * rz
-            if bx > b_clip:
-                bx = b_clip
-            elif bx < -b_clip:
-                bx = -b_clip
-            if by > b_clip:
-                by = b_clip
-            elif by < -b_clip:
-                by = -b_clip
-            if bz > b_clip:
-                bz = b_clip
-            elif bz < -b_clip:
-                bz = -b_clip
-            # ---------------- re-orthonormalise: K unit, I ⟂ K unit
-            n2 = kx * kx + ky * ky + kz * kz
-            s = 1.0 / math.sqrt(n2)
-            nkx = s * kx
-            nky = s * ky
-            nkz = s * kz
-            d = ix * nkx + iy * nky + iz * nkz
-            nix = ix - d * nkx
-            niy = iy - d * nky
-            niz = iz - d * nkz
-            n2i = nix * nix + niy * niy + niz * niz
-            if n2 > 0.0 and math.isfinite(n2) and n2i > 1e-12 and math.isfinite(n2i):
-                s = 1.0 / math.sqrt(n2i)
-                ix = s * nix
-                iy = s * niy
-                iz = s * niz
-                kx = nkx
-                ky = nky
-                kz = nkz
-            else:  # cannot happen on finite data; keep the last good frame
+                rate2 = math.inf
+                if gyro_ok:
+                    rate2 = (gx - bx) * (gx - bx) + (gy - by) * (gy - by) + (gz - bz) * (gz - bz)
+                mag_ok, wm, ix, iy, iz = _heading_step(st, cnt, p, dt, fm0, f_mlp, f_mref,
+                                                       mx, my, mz, mn2, rate2,
+                                                       ix, iy, iz, kx, ky, kz)  # fmt: skip
+            # bias in motion, after the start-up
+            if ki > 0.0 and gyro_ok and not at_rest and st[_LP_ON] != 0.0:
+                bx, by, bz = _motion_bias(p, dt, bx, by, bz, rx, ry, rz)
+            ok, ix, iy, iz, kx, ky, kz = orthonormalise(ix, iy, iz, kx, ky, kz)
+            if not ok:  # cannot happen on finite data; keep the last good frame
                 cnt[6] += 1
                 ix = st[0]
                 iy = st[1]
@@ -722,35 +875,17 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
             st[3] = kx
             st[4] = ky
             st[5] = kz
-        elif not mag_ok:
+        if use_mag and not mag_ok:
             cnt[2] += 1
         cnt[0] += 1
-        # ---------------- output: DCM = [I J K], J = K × I
-        jx = ky * iz - kz * iy
-        jy = kz * ix - kx * iz
-        jz = kx * iy - ky * ix
-        o = 9 * i
-        out[o] = ix
-        out[o + 1] = jx
-        out[o + 2] = kx
-        out[o + 3] = iy
-        out[o + 4] = jy
-        out[o + 5] = ky
-        out[o + 6] = iz
-        out[o + 7] = jz
-        out[o + 8] = kz
+        write_dcm(out, 9 * i, ix, iy, iz, ky * iz - kz * iy, kz * ix - kx * iz,
+                  kx * iy - ky * ix, kx, ky, kz)  # fmt: skip
         bias_out[b3] = bx
         bias_out[b3 + 1] = by
         bias_out[b3 + 2] = bz
         wa_out[i] = wa
         wm_out[i] = wm
         rest_out[i] = 1.0 if at_rest else 0.0
-    st[0] = ix
-    st[1] = iy
-    st[2] = iz
-    st[3] = kx
-    st[4] = ky
-    st[5] = kz
     st[6] = bx
     st[7] = by
     st[8] = bz
@@ -797,11 +932,20 @@ def _seed_vector(state: RobustState, dcm0: np.ndarray, params: RobustParams, acc
     if an and mn:
         s = sum(x * y for x, y in zip(accel_sum, mag_sum, strict=True)) / (an * mn)
         dip = -math.asin(max(-1.0, min(1.0, s)))
-    v[_MD_REF] = dip
+    _set_dip(v, dip)
     v[_MN_LP] = v[_MN_REF]
-    v[_MD_LP] = dip
+    v[_MC_N] = v[_MN_REF]
     v[_MLPOK] = 1.0
+    v[_M_UND_T] = params.mag_min_undisturbed_s
+    v[_S0 : _S0 + 3] = v[_G_REF] * dcm0[:, 2]  # the accel filters start at DCM0's up
+    v[_S2 : _S2 + 3] = v[_S0 : _S0 + 3]
     return v
+
+
+def _set_dip(v: np.ndarray, dip: float) -> None:
+    v[_MD_REF] = dip
+    v[_MD_LP] = dip
+    v[_MC_D] = dip
 
 
 def propagate_robust(
@@ -833,7 +977,7 @@ def propagate_robust(
         ``(n, 3)`` specific force in any unit (g, m/s², LSB…): only its direction and
         ``|a|`` relative to ``params.gravity`` (or the learnt reference) are used.
     mag
-        ``(n, 3)`` magnetic field in any unit.
+        ``(n, 3)`` magnetic field in any unit, or None: 6D (as ``use_mag=False``).
     params
         :class:`RobustParams` (None: defaults).
     seed
@@ -852,6 +996,9 @@ def propagate_robust(
     params = RobustParams() if params is None else params
     t = np.ascontiguousarray(t_ns, dtype=np.int64).reshape(-1)
     n = len(t)
+    if mag is None:
+        params = params.replace(use_mag=False)
+        mag = np.full((n, 3), np.nan)
     g = _as_vectors(gyro, n, "gyro")
     if gyro_unit not in _GYRO_SCALE:
         raise ValueError(f"gyro_unit must be 'rad/s' or 'deg/s', got {gyro_unit!r}")
@@ -931,6 +1078,9 @@ def _initialise(new: RobustState, t, a, m, params: RobustParams, seed, out) -> i
         good = np.isfinite(sd.reshape(n, 9)).all(axis=1)
         k = int(np.argmax(good)) if good.any() else None
         stop = n if k is None else k + 1
+    elif not params.use_mag:
+        k = _accel_only_window(new, a, params.init_samples)
+        stop = n if k is None else k + 1
     else:
         if new.init is None:
             new.init = InitAccumulator(params.init_samples)
@@ -966,8 +1116,10 @@ def _initialise(new: RobustState, t, a, m, params: RobustParams, seed, out) -> i
         mn = _vec_norm(mlist[k])
         if mn is not None:  # dip reference from DCM0's up and the seed row's field
             s = sum(x * y for x, y in zip(mlist[k], dcm0[:, 2].tolist(), strict=True)) / mn
-            v[_MD_REF] = -math.asin(max(-1.0, min(1.0, s)))
-            v[_MD_LP] = v[_MD_REF]
+            _set_dip(v, -math.asin(max(-1.0, min(1.0, s))))
+    elif not params.use_mag:
+        dcm0 = _accel_only_dcm(new.accel_only[:3])
+        v = _seed_vector(new, dcm0, params, None, None)
     else:
         dcm0 = new.init.dcm0
         v = _seed_vector(new, dcm0, params, new.init.accel_sum, new.init.mag_sum)
@@ -977,6 +1129,35 @@ def _initialise(new: RobustState, t, a, m, params: RobustParams, seed, out) -> i
     new.prev_t_ns = int(t[k])
     new.init = None
     return k + 1
+
+
+def _accel_only_window(new: RobustState, a: np.ndarray, samples: int) -> int | None:
+    """6D init window: sum the first ``samples`` valid accels (in place on ``new``);
+    the row that completes it, or None."""
+    acc = new.accel_only
+    for i, (x, y, z) in enumerate(a.tolist()):
+        if _vec_norm((x, y, z)) is None:
+            continue
+        acc[0] = acc[0] + x
+        acc[1] = acc[1] + y
+        acc[2] = acc[2] + z
+        acc[3] += 1
+        if acc[3] >= samples:
+            return i
+    return None
+
+
+def _accel_only_dcm(accel_sum) -> np.ndarray:
+    """DCM0 without a magnetometer: K along the mean accel, I the body x axis made
+    horizontal (the body y axis if x is vertical): an arbitrary, fixed heading."""
+    k = np.asarray(accel_sum, dtype=np.float64)
+    k = k / np.linalg.norm(k)
+    for axis in (np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])):
+        i = axis - np.dot(axis, k) * k
+        if np.linalg.norm(i) > 0.1:
+            break
+    i = i / np.linalg.norm(i)
+    return np.stack([i, np.cross(k, i), k], axis=1)
 
 
 def run_robust(
@@ -991,7 +1172,8 @@ def run_robust(
     diagnostics: bool = False,
 ):
     """Whole stream at once (init window + robust propagation). Returns
-    ``(dcm (n, 3, 3), final_state)`` (plus ``diag`` with ``diagnostics=True``)."""
+    ``(dcm (n, 3, 3), final_state)`` (plus ``diag`` with ``diagnostics=True``).
+    ``mag=None``: 6D."""
     return propagate_robust(
         RobustState(), t_ns, gyro, accel, mag, params,
         gyro_unit=gyro_unit, backend=backend, diagnostics=diagnostics,

@@ -15,7 +15,7 @@ from imupipe.errors import DataError
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.params import Params
-from imupipe.pipeline.plugin import Stage
+from imupipe.pipeline.plugin import Stage, require_fields
 from imupipe.pipeline.schema import Field, Schema
 from imupipe.plugins._common import as_float, orientation_mask
 from imupipe.plugins._robust_params import RobustOptions, to_kernel
@@ -84,8 +84,10 @@ class PropagateParams(Params):
     mode: Literal["thesis", "robust"] = P(
         "thesis",
         description="thesis: the firmware's algorithm, bit for bit (no re-orthogonalisation); "
-        "robust: rate-independent gains, exact rotation, re-orthonormalisation, gyro-bias "
-        "tracking, accel/mag disturbance gating (docs/accuracy.md)",
+        "robust: exact rotation, accelerometer low-passed in the strapdown frame, magnetic "
+        "disturbance rejection, gyro-bias estimation, rate-independent time constants "
+        "(docs/accuracy.md); 6D (no magnetometer) when the input has no 'mag' field or "
+        "robust.use_mag is false",
     )
     robust: RobustOptions | None = P(
         None, description="robust-mode parameters (time constants in s); defaults if omitted"
@@ -118,8 +120,11 @@ class Propagate(Stage):
     ``mode: robust`` is a separate, named improvement beyond the thesis (the thesis mode
     is untouched): the same DCM idea with time constants in seconds, an exact Rodrigues
     step, re-orthonormalisation of I against K, online gyro-bias estimation, and
-    down-weighting of accel/mag corrections under linear acceleration or magnetic
-    disturbance. ``weights`` and ``dt_mode`` apply to thesis mode only."""
+    the accelerometer low-passed in the strapdown frame (VQF's idea), magnetic
+    disturbance rejection. Without a ``mag`` field (or with ``robust: {use_mag: false}``)
+    it runs 6D: inclination only, heading from the gyro; it then needs no ``dcm`` field
+    either (DCM0 from the mean accel, arbitrary heading). ``weights`` and ``dt_mode``
+    apply to thesis mode only."""
 
     name = "propagate"
     summary = "Weighted gyro/accel/mag DCM propagation (mode: thesis or robust)"
@@ -137,23 +142,43 @@ class Propagate(Stage):
             self.state = ThesisState()
         self.gyro_unit = "rad/s"
         self.seen = 0
+        self.six_d = False
+        self.seeded = True
+
+    def required_fields(self):
+        if not self.robust:
+            return self.needs
+        return {k: v for k, v in self.needs.items() if k not in ("mag", "dcm")}
 
     def output_schema(self, schema: Schema) -> Schema:
         self.gyro_unit = schema["gyro"].unit
-        return schema.with_metadata(propagate_mode=self.params.mode)
+        mode = self.params.mode
+        if self.robust:
+            if "mag" in schema:
+                require_fields(schema, {"mag": PHYSICAL_MAG}, self.name)
+            self.six_d = "mag" not in schema or not self.kernel_params.use_mag
+            if self.six_d:
+                self.kernel_params = self.kernel_params.replace(use_mag=False)
+                mode = "robust_6d"
+            self.seeded = "dcm" in schema
+            if not self.seeded:
+                schema = schema.with_fields(DCM)
+        return schema.with_metadata(propagate_mode=mode)
 
     def process(self, batch: Batch) -> Batch:
         p = self.params
         self.seen += len(batch)
         backend = auto_backend(p.backend, seen=self.seen)
-        seed = None if self.state.initialised else as_float(batch, "dcm")
+        seed = None
+        if not self.state.initialised and (self.seeded or not self.robust):
+            seed = as_float(batch, "dcm")
         if self.robust:
             dcm, self.state = propagate_robust(
                 self.state,
                 batch.t_ns,
                 as_float(batch, "gyro"),
                 as_float(batch, "accel"),
-                as_float(batch, "mag"),
+                None if self.six_d else as_float(batch, "mag"),
                 self.kernel_params,
                 gyro_unit=self.gyro_unit,
                 seed=seed,

@@ -203,25 +203,26 @@ def test_tracks_constant_rotation_and_units():
 
 
 def test_rate_independent_time_constant():
-    """A 10° tilt error decays as exp(−t/tau_acc), at 50 Hz as at 400 Hz (accelerometer
-    only); with the magnetometer too, both rates still give the same decay."""
+    """A 10° tilt error decays as the step response of the second-order Butterworth
+    low-pass (cut-off ``√2/τ`` rad/s, damping ``1/√2``): at ``t = τ`` the error is
+    ``10°·e⁻¹·(cos 1 + sin 1)``, at 50 Hz as at 400 Hz, with or without the
+    magnetometer (where the tilted start also disturbs the heading, alike at both
+    rates)."""
     p = RobustParams(bias_tau_s=None)
     errs = {}
     for rate in (50.0, 400.0):
         for use_mag in (False, True):
             t, g, a, m, truth = synth((0, 0, 0), rate_hz=rate, seconds=40.0, noise=0.0)
-            if not use_mag:
-                m = np.full_like(m, np.nan)
             k = int(30 * rate)  # seed after the start-up phase (30 s since the start)
             seed = np.full((len(t), 3, 3), np.nan)
             seed[k] = dcm_from_angles(10.0, 0.0, 0.0)
-            d, _ = propagate_robust(RobustState(), t, g, a, m, p, seed=seed)
+            d, _ = propagate_robust(RobustState(), t, g, a, m if use_mag else None, p, seed=seed)
             j = k + int(p.tau_acc_s * rate)
             errs[rate, use_mag] = angle_error_deg(d[j : j + 1], truth[j : j + 1])[0]
-    expected = 10.0 * math.exp(-1.0)
-    assert errs[50.0, False] == pytest.approx(expected, abs=1e-6)
-    assert errs[400.0, False] == pytest.approx(expected, abs=1e-6)
-    assert errs[50.0, True] == pytest.approx(errs[400.0, True], abs=0.02)
+    expected = 10.0 * math.exp(-1.0) * (math.cos(1.0) + math.sin(1.0))
+    assert errs[50.0, False] == pytest.approx(expected, abs=0.1)
+    assert errs[400.0, False] == pytest.approx(expected, abs=0.1)
+    assert errs[50.0, True] == pytest.approx(errs[400.0, True], abs=0.1)
 
 
 def test_seed_path_matches_internal_init(slow):
@@ -242,6 +243,8 @@ def test_params_validation():
         RobustParams(acc_accept=0.3, acc_reject=0.2)
     with pytest.raises(ValueError):
         RobustParams(init_samples=0)
+    with pytest.raises(ValueError):
+        RobustParams(mag_reject_factor=0.5)
     with pytest.raises(ValueError):
         run_robust(np.zeros(3, np.int64), np.zeros((3, 3)), np.zeros((2, 3)), np.zeros((3, 3)))
     assert RobustParams().replace(tau_mag_s=5.0).tau_mag_s == 5.0
@@ -282,30 +285,179 @@ def test_gyro_bias_learnt_in_motion():
     assert np.dot(diag["bias"][-1], bias) > 0.3 * np.dot(bias, bias)
 
 
-def test_linear_acceleration_is_gated():
-    t, g, a, m, truth = synth((0, 0, 0), rate_hz=100, seconds=40)
+def _push(a, truth, lo, hi, acc_world):
+    """Add a linear acceleration given in world (NWU) axes to the specific force."""
     a = a.copy()
-    a[2000:2500] += np.array([6.0, 0.0, 4.0])  # 5 s of strong linear acceleration
-    d, st = run_robust(t, g, a, m)
-    assert angle_error_deg(d[2000:2600], truth[2000:2600]).max() < 0.2
-    assert st.counters["accel_gated"] >= 500
-    off = RobustParams(acc_accept=10.0, acc_reject=20.0)
-    d_off, _ = run_robust(t, g, a, m, off)
-    assert angle_error_deg(d_off[2000:2600], truth[2000:2600]).max() > 10
+    a[lo:hi] += np.einsum("nij,j->ni", truth[lo:hi], np.asarray(acc_world, dtype=float))
+    return a
 
 
-def test_magnetic_disturbance_is_gated_then_accepted():
-    t, g, a, m, truth = synth((0, 0, 45), rate_hz=100, seconds=120)
-    m = m.copy()
-    m[3000:] += np.array([20.0, 10.0, 0.0]) @ truth[3000].T  # a magnet near the sensor
+def test_constant_linear_acceleration_5s():
+    """5 s of a constant 3 m/s² horizontal acceleration (a car pulling away; the naive
+    accelerometer tilt is 17°) on a sensor turning slowly. The default filter (the
+    strapdown-frame low-pass alone) follows it as a 3 s low-pass does; with the gate on
+    the sustained acceleration (``acc_accept``) the inclination holds to a fraction of a
+    degree, and it recovers once the acceleration ends. (The gate is off by default: on
+    BROAD it costs more than it saves, docs/accuracy.md.)"""
+    t, g, a, m, truth = synth((5, -10, 30), rate_hz=100, seconds=60, omega=(0.0, 0.0, 0.2),
+                              moving_from_s=10.0)  # fmt: skip
+    a = _push(a, truth, 3000, 3500, (3.0, 0.0, 0.0))
+    naive = math.degrees(math.atan2(3.0, 9.81))
+    gated = RobustParams(acc_accept=0.1, acc_reject=0.2)
+    err = {}
+    for name, p in (("default", None), ("gated", gated)):
+        d, _st = run_robust(t, g, a, m, p)
+        e = angle_error_deg(d, truth)
+        err[name] = e[3000:3600].max()
+        assert e[5000:].max() < 1.0  # recovered 15 s after the push (the heading last)
+    assert err["gated"] < 1.5
+    # the default follows as the low-pass's step response: 83 % of the way at t = 5/3 τ
+    step = 1 - math.exp(-5 / 3) * (math.cos(5 / 3) + math.sin(5 / 3))
+    assert err["default"] == pytest.approx(step * naive, abs=1.0)
+    # a push that stops again (1 g for 0.5 s, then -1 g for 0.5 s: the velocity comes
+    # back to zero) integrates to nothing in the strapdown-frame low-pass
+    a0 = synth((5, -10, 30), rate_hz=100, seconds=60, omega=(0.0, 0.0, 0.2),
+               moving_from_s=10.0)[2]  # fmt: skip
+    a2 = _push(_push(a0, truth, 3000, 3050, (9.81, 0.0, 0.0)), truth, 3050, 3100,
+               (-9.81, 0.0, 0.0))  # fmt: skip
+    d, _ = run_robust(t, g, a2, m)
+    e = angle_error_deg(d, truth)[3000:3600]
+    assert e.max() < 0.1 * math.degrees(math.atan(1.0))
+
+
+def test_translation_back_and_forth_averages_out():
+    """A 1 Hz back-and-forth translation of ±8 m/s² (more than the BROAD fast
+    translation trials): the strapdown-frame low-pass averages it out, so the
+    inclination stays within a degree, where the accelerometer's direction swings by 39°."""
+    t, g, a, m, truth = synth((0, 15, -40), rate_hz=200, seconds=60, omega=(0.1, 0.0, 0.3),
+                              moving_from_s=5.0)  # fmt: skip
+    s = t / 1e9
+    lin = np.zeros((len(t), 3))
+    on = s > 10
+    lin[on, 0] = 8.0 * np.sin(2 * np.pi * s[on])
+    lin[on, 1] = 4.0 * np.sin(2 * np.pi * 0.7 * s[on])
+    a = a + np.einsum("nij,nj->ni", truth, lin)
+    d, _ = run_robust(t, g, a, m)
+    e = angle_error_deg(d, truth)
+    assert e[2000:].max() < 3.0  # the start of the oscillation: a velocity step
+    assert e[4000:].max() < 1.0
+
+
+def test_magnet_near_the_path_is_rejected_then_recovered():
+    """The sensor passes a magnet for 20 s (its field grows and fades with the distance):
+    the disturbance is detected (norm and dip off the learnt reference), the heading is
+    the gyro's meanwhile, and the magnetometer is used again afterwards."""
+    t, g, a, m, truth = synth((0, 0, 45), rate_hz=100, seconds=120, omega=(0, 0, 0.15),
+                              moving_from_s=5.0, gyro_bias=(0, 0, 0.002))  # fmt: skip
+    s = t / 1e9
+    # a dipole passed at 10 cm, 5 cm/s: its field falls as the cube of the distance
+    near = ((0.1 / np.hypot(0.1, 0.05 * (s - 50.0))) ** 3)[:, None]
+    m_dist = m + near * np.einsum("nij,j->ni", truth, np.array([60.0, 40.0, 20.0]))
     p = RobustParams()
-    d, st = run_robust(t, g, a, m, p)
-    # rejected for mag_new_field_s: heading held by the gyro
-    j = 3000 + int(p.mag_new_field_s * 100) - 10
-    assert angle_error_deg(d[3000:j], truth[3000:j]).max() < 0.2
-    assert st.counters["mag_gated"] > 2000
-    # then the new field is taken as the reference
-    assert st.counters["mag_new_field"] >= 1
+    d, st = run_robust(t, g, a, m_dist, p)
+    e = angle_error_deg(d, truth)
+    d_raw, _ = run_robust(t, g, a, m_dist, RobustParams(mag_norm_th=10.0, mag_dip_th_deg=90.0))
+    e_raw = angle_error_deg(d_raw, truth)
+    assert e_raw[4000:6000].max() > 10.0  # what the field would do if it were believed
+    # what gets through is the fringe, where the norm and dip are still within bounds
+    assert e[4000:6000].max() < 0.3 * e_raw[4000:6000].max()
+    assert e[4000:6000].max() < 3.0
+    assert st.counters["mag_gated"] > 300
+    assert e[-1000:].max() < 0.6  # back on the magnetometer
+
+
+def test_magnet_attached_to_the_body():
+    """A magnet fixed to the sensor from 30 s on (a hard-iron offset in body axes): the
+    field's norm and dip change with the orientation, the correction stays off, and the
+    heading is held by the gyro instead of swinging with the offset."""
+    t, g, a, m, truth = synth((0, 10, 0), rate_hz=100, seconds=90, omega=(0.3, -0.2, 0.6),
+                              moving_from_s=5.0)  # fmt: skip
+    m2 = m.copy()
+    m2[3000:] += np.array([25.0, -15.0, 10.0])
+    d, st = run_robust(t, g, a, m2)
+    e = angle_error_deg(d, truth)
+    d_raw, _ = run_robust(t, g, a, m2, RobustParams(mag_norm_th=10.0, mag_dip_th_deg=90.0))
+    assert angle_error_deg(d_raw, truth)[3000:].max() > 10.0
+    assert e[3000:].max() < 1.0
+    assert st.counters["mag_gated"] > 4000
+
+
+def test_new_field_is_accepted():
+    """A permanent change of field (a new room, a steel desk) consistent while the sensor
+    turns becomes the new reference after ``mag_new_s``."""
+    t, g, a, m, truth = synth((0, 0, 45), rate_hz=100, seconds=120, omega=(0, 0, 0.5),
+                              moving_from_s=5.0)  # fmt: skip
+    m2 = m.copy()
+    m2[3000:] *= 1.5  # same direction, 50 % stronger: heading still right
+    p = RobustParams()
+    d, st = run_robust(t, g, a, m2, p)
+    assert st.counters["mag_new_field"] == 1
+    assert st.mag_reference[0] == pytest.approx(1.5 * 45.0, rel=0.01)
+    assert angle_error_deg(d, truth)[3000 + int(p.mag_new_s * 100) + 500 :].max() < 0.5
+
+
+def test_rest_break_30s():
+    """30 s at rest in the middle of a motion, with a gyro bias: the bias is learnt at
+    rest, so even without the magnetometer (6D) the heading does not drift during the
+    break, and the motion afterwards is tracked."""
+    bias = np.array([0.004, -0.003, 0.006])  # 0.2-0.35 °/s
+    n_rate = 100
+    t1, g1, a1, _m1, tr1 = synth((10, -5, 20), rate_hz=n_rate, seconds=100,
+                                omega=(0.2, 0.3, -0.4), gyro_bias=bias)  # fmt: skip
+    # rest from 30 s to 60 s: hold the orientation reached at 30 s
+    k0, k1 = 30 * n_rate, 60 * n_rate
+    truth = tr1.copy()
+    truth[k0:k1] = tr1[k0]
+    up = np.array([0.0, 0.0, 1.0])
+    a = a1.copy()
+    a[k0:k1] = truth[k0:k1] @ up * 9.81
+    g = g1.copy()
+    g[k0:k1] = bias
+    # after the break the motion continues from the held orientation
+    w = np.array([0.2, 0.3, -0.4])
+    for i in range(k1, len(t1)):
+        truth[i] = (truth[k0].T @ expm(w * (t1[i] - t1[k1 - 1]) / 1e9)).T
+    a[k1:] = truth[k1:] @ up * 9.81
+    d6, _st6, diag = run_robust(t1, g, a, None, diagnostics=True)
+    assert diag["rest"][k0 + 400 : k1].all()
+    np.testing.assert_allclose(diag["bias"][k1 - 1], bias, atol=3e-4)
+    j = k0 + 1000  # the inclination transient of the motion has settled
+    rel = np.einsum("nji,njk->nik", d6[j:k1], d6[j : j + 1].repeat(k1 - j, 0))
+    drift = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert drift.max() < 0.2  # 0.35 °/s for 20 s would be 7°
+    incl = np.degrees(np.arccos(np.clip(np.einsum("nij,nij->n", d6[:, :, 2:], truth[:, :, 2:]), -1, 1)))
+    assert incl[k1:].max() < 0.5
+
+
+def test_long_gap_restarts_convergence():
+    """A 30 s gap in the stream during which the sensor was turned: the gyro step is
+    skipped, the start-up convergence restarts, and the estimate is right again within a
+    few seconds instead of a few time constants."""
+    t, g, a, m, _truth = synth((0, 0, 0), rate_hz=100, seconds=20)
+    t2, g2, a2, m2, truth2 = synth((40, -30, 120), rate_hz=100, seconds=20, seed=1)
+    tt = np.concatenate([t, t2 + t[-1] + 30_000_000_000])
+    d, st = run_robust(tt, np.concatenate([g, g2]), np.concatenate([a, a2]),
+                       np.concatenate([m, m2]))  # fmt: skip
+    assert st.counters["gaps"] == 1
+    e = angle_error_deg(d[len(t) :], truth2)
+    assert e[300:].max() < 0.5  # 3 s after the gap
+
+
+def test_six_d_inclination_only():
+    """No magnetometer: the inclination is right, the heading is the gyro's (fixed
+    arbitrary start), and mag data, if given with ``use_mag=False``, is ignored."""
+    t, g, a, m, truth = synth((20, -10, 70), rate_hz=100, seconds=30, omega=(0.3, 0.2, -0.5),
+                              moving_from_s=5.0)  # fmt: skip
+    d, st = run_robust(t, g, a, None)
+    ok = np.isfinite(d).all(axis=(1, 2))
+    assert ok.sum() == len(t) - 19
+    incl = np.degrees(np.arccos(np.clip(np.einsum("ni,ni->n", d[ok, :, 2], truth[ok, :, 2]), -1, 1)))
+    assert incl.max() < 0.3
+    assert st.counters["bad_mag"] == 0 and st.counters["mag_gated"] == 0
+    d2, _ = run_robust(t, g, a, m * 0 + 1e6, RobustParams(use_mag=False))
+    np.testing.assert_array_equal(d2, d)
+    d_py, _ = run_robust(t[:3000], g[:3000], a[:3000], None, backend="python")
+    np.testing.assert_array_equal(d_py, d[:3000])
 
 
 # --------------------------------------------------------------------------- accuracy
