@@ -23,6 +23,9 @@ __all__ = [
 ]
 
 _PENDING: list = []
+#: Below this squared angle (0.05 rad) :func:`rotation_axis` uses the Taylor series of
+#: sin and 1 − cos to four terms: the first term left out is below 1e-16 of the result.
+_SERIES_MAX2 = 0.05 * 0.05
 _REGISTERED: set = set()
 
 
@@ -50,8 +53,13 @@ def rotation_axis(rx, ry, rz):
     th2 = rx * rx + ry * ry + rz * rz
     if th2 > 0.0 and math.isfinite(th2):
         th = math.sqrt(th2)
+        q = 1.0 / th
+        if th2 < _SERIES_MAX2:  # Taylor series: exact to rounding here, and no libm calls
+            omc = th2 * (0.5 - th2 * (1.0 / 24.0 - th2 * (1.0 / 720.0 - th2 * (1.0 / 40320.0))))
+            s = th * (1.0 - th2 * (1.0 / 6.0 - th2 * (1.0 / 120.0 - th2 * (1.0 / 5040.0))))
+            return q * rx, q * ry, q * rz, 1.0 - omc, s, omc
         c = math.cos(th)
-        return rx / th, ry / th, rz / th, c, math.sin(th), 1.0 - c
+        return q * rx, q * ry, q * rz, c, math.sin(th), 1.0 - c
     return 0.0, 0.0, 0.0, 1.0, 0.0, 0.0
 
 

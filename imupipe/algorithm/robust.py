@@ -49,7 +49,7 @@ estimation with bias estimation and magnetic disturbance rejection", Information
    heading is the gyro's (free).
 7. **Re-orthonormalisation** every step (:func:`~.kernel_steps.orthonormalise`).
 
-All gains are time constants in seconds, evaluated from each sample's ``dt`` (to 0.1 µs),
+All gains are time constants in seconds, evaluated from each sample's ``dt`` (to 1 %),
 so the filter behaves the same at any sample rate and across rate changes. After a gap
 (``dt > max_gap_s``) the gyro step is skipped and the start-up convergence restarts.
 
@@ -280,7 +280,12 @@ _MC_T = 36  # candidate acceptance time
 _A_REJ_T = 37  # accelerometer rejection time
 _LP_ON = 38  # 1 once the accel low-pass left its running-mean start-up
 _S2 = 39  # short accel low-pass for the gating (3), strapdown frame in body axes
-_NSTATE = 42
+_DTC = 42  # the time step the current gains are computed for
+_NSTATE = 43
+
+#: Relative change of the time step that makes the kernel recompute its gains (the
+#: filters' fractions are exact for a time step within this of the actual one).
+_DT_TOL = 0.01
 
 # parameter vector
 (_P_TA, _P_TM, _P_MAG, _P_GFIX, _P_AACC, _P_AREJ, _P_AMAX, _P_ASUS, _P_MNTH, _P_MDTH, _P_MLPT,
@@ -512,7 +517,7 @@ def _rest_step(st, cnt, p, dt, f_rest, f_rb, gx, gy, gz, ax, ay, az, an2, bx, by
 
 
 @jitable
-def _gyro_step(st, cnt, dt, wx, wy, wz, ix, iy, iz, kx, ky, kz):
+def _gyro_step(st, cnt, dt, wx, wy, wz, ix, iy, iz, kx, ky, kz, gated):
     """Predict: the world vectors I, K and the accelerometer filter's state (all in body
     axes) turn by ``−ω·dt`` (exact rotation). Returns the new I, K (unchanged, counted
     as ``rejected``, if the step is not finite)."""
@@ -523,10 +528,11 @@ def _gyro_step(st, cnt, dt, wx, wy, wz, ix, iy, iz, kx, ky, kz):
         cnt[6] += 1
         return ix, iy, iz, kx, ky, kz
     for o in (_S0, _S1, _S2):
-        vx, vy, vz = rodrigues(ux, uy, uz, c, s, omc, st[o], st[o + 1], st[o + 2])
-        st[o] = vx
-        st[o + 1] = vy
-        st[o + 2] = vz
+        if o != _S2 or gated:
+            vx, vy, vz = rodrigues(ux, uy, uz, c, s, omc, st[o], st[o + 1], st[o + 2])
+            st[o] = vx
+            st[o + 1] = vy
+            st[o + 2] = vz
     return nix, niy, niz, nkx, nky, nkz
 
 
@@ -610,9 +616,10 @@ def _accel_lowpass(st, p, dt, b0, a1, a2, xx, xy, xz):
 
 
 @jitable
-def _tilt_correction(ix, iy, iz, kx, ky, kz, yx, yy, yz):
+def _tilt_correction(ix, iy, iz, kx, ky, kz, yx, yy, yz, want_angle):
     """Turn the frame so that K lies along ``y`` (about ``K × y``, by the exact angle).
-    Returns the rotation vector (body axes) and the new I, K."""
+    Returns the rotation vector (body axes; zero unless ``want_angle``) and the new I,
+    K."""
     n2 = yx * yx + yy * yy + yz * yz
     if not (n2 > 0.0 and math.isfinite(n2)):
         return 0.0, 0.0, 0.0, ix, iy, iz, kx, ky, kz
@@ -626,13 +633,14 @@ def _tilt_correction(ix, iy, iz, kx, ky, kz, yx, yy, yz):
     sn = math.sqrt(cx * cx + cy * cy + cz * cz)
     if not sn > 0.0:
         return 0.0, 0.0, 0.0, ix, iy, iz, kx, ky, kz
-    q = math.atan2(sn, kx * k1x + ky * k1y + kz * k1z) / sn
-    rx = q * cx
-    ry = q * cy
-    rz = q * cz
-    ux, uy, uz, c, s, omc = rotation_axis(rx, ry, rz)
-    nix, niy, niz = rodrigues(ux, uy, uz, c, s, omc, ix, iy, iz)
-    return rx, ry, rz, nix, niy, niz, k1x, k1y, k1z
+    # cos and sin of the angle are K·y and |K × y|: no trigonometry for the step
+    c = kx * k1x + ky * k1y + kz * k1z
+    q = 1.0 / sn
+    nix, niy, niz = rodrigues(q * cx, q * cy, q * cz, c, sn, 1.0 - c, ix, iy, iz)
+    if want_angle:
+        q = math.atan2(sn, c) / sn
+        return q * cx, q * cy, q * cz, nix, niy, niz, k1x, k1y, k1z
+    return 0.0, 0.0, 0.0, nix, niy, niz, k1x, k1y, k1z
 
 
 @jitable
@@ -650,7 +658,8 @@ def _inclination_step(st, cnt, p, dt, b0, a1, a2, f_gate, ax, ay, az, ix, iy, iz
     if wa < 1.0 and st[_LP_ON] != 0.0:
         _hold_lowpass(st, wa, b0, a2, gref * kx, gref * ky, gref * kz)
     yx, yy, yz = _accel_lowpass(st, p, dt, b0, a1, a2, xx, xy, xz)
-    rx, ry, rz, ix, iy, iz, kx, ky, kz = _tilt_correction(ix, iy, iz, kx, ky, kz, yx, yy, yz)
+    rx, ry, rz, ix, iy, iz, kx, ky, kz = _tilt_correction(ix, iy, iz, kx, ky, kz, yx, yy, yz,
+                                                          p[_P_KI] > 0.0)  # fmt: skip
     return wa, rx, ry, rz, ix, iy, iz, kx, ky, kz
 
 
@@ -785,6 +794,7 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
     ([prev_t_ns]) and ``cnt`` (counters) are updated in place.
     """
     use_mag = p[_P_MAG] != 0.0
+    gated = p[_P_AACC] >= 0.0
     ki = p[_P_KI]
     ix = st[0]
     iy = st[1]
@@ -796,8 +806,7 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
     by = st[7]
     bz = st[8]
     tp = pt[0]
-    dq_c = -1
-    b0, a1, a2, fm0, f_rest, f_rb, f_mlp, f_mref, f_gate = _gains(p, 1e-3)
+    b0, a1, a2, fm0, f_rest, f_rb, f_mlp, f_mref, f_gate = _gains(p, st[_DTC])
     for i in range(start, n):
         b3 = 3 * i
         ti = t[i]
@@ -826,12 +835,12 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
         wm = 0.0
         at_rest = False
         if dt > 0.0:
-            dq = (dns + 50) // 100  # the gains for dt to 0.1 us (cached)
-            if dq != dq_c:
-                dq_c = dq
+            dtc = st[_DTC]
+            if abs(dt - dtc) > _DT_TOL * dtc:  # the gains, for dt to 1 % (state: split-proof)
                 # (the bilinear transform holds for dt well below 2·tau_acc)
-                dtg = min(dq * 1e-7, p[_P_TA])
-                b0, a1, a2, fm0, f_rest, f_rb, f_mlp, f_mref, f_gate = _gains(p, dtg)
+                dtc = min(dt, p[_P_TA])
+                st[_DTC] = dtc
+                b0, a1, a2, fm0, f_rest, f_rb, f_mlp, f_mref, f_gate = _gains(p, dtc)
             st[_T_SINCE] = st[_T_SINCE] + dt
             if gyro_ok and acc_ok:
                 at_rest, bx, by, bz = _rest_step(st, cnt, p, dt, f_rest, f_rb, gx, gy, gz,
@@ -840,7 +849,7 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
                 st[_REST_T] = 0.0
             if gyro_step and gyro_ok:
                 ix, iy, iz, kx, ky, kz = _gyro_step(st, cnt, dt, gx - bx, gy - by, gz - bz,
-                                                    ix, iy, iz, kx, ky, kz)  # fmt: skip
+                                                    ix, iy, iz, kx, ky, kz, gated)  # fmt: skip
             # inclination: low-pass of the (gated) accel in the strapdown frame
             rx = 0.0
             ry = 0.0
@@ -939,6 +948,7 @@ def _seed_vector(state: RobustState, dcm0: np.ndarray, params: RobustParams, acc
     v[_M_UND_T] = params.mag_min_undisturbed_s
     v[_S0 : _S0 + 3] = v[_G_REF] * dcm0[:, 2]  # the accel filters start at DCM0's up
     v[_S2 : _S2 + 3] = v[_S0 : _S0 + 3]
+    v[_DTC] = 1e-3  # replaced by the first time step
     return v
 
 
@@ -1135,15 +1145,19 @@ def _accel_only_window(new: RobustState, a: np.ndarray, samples: int) -> int | N
     """6D init window: sum the first ``samples`` valid accels (in place on ``new``);
     the row that completes it, or None."""
     acc = new.accel_only
-    for i, (x, y, z) in enumerate(a.tolist()):
-        if _vec_norm((x, y, z)) is None:
-            continue
-        acc[0] = acc[0] + x
-        acc[1] = acc[1] + y
-        acc[2] = acc[2] + z
-        acc[3] += 1
-        if acc[3] >= samples:
-            return i
+    pos = 0
+    while pos < len(a):  # only the rows it needs, in chunks (invalid rows do not count)
+        size = max(samples - int(acc[3]), 64)
+        for i, (x, y, z) in enumerate(a[pos : pos + size].tolist(), start=pos):
+            if _vec_norm((x, y, z)) is None:
+                continue
+            acc[0] = acc[0] + x
+            acc[1] = acc[1] + y
+            acc[2] = acc[2] + z
+            acc[3] += 1
+            if acc[3] >= samples:
+                return i
+        pos += size
     return None
 
 

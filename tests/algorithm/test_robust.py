@@ -353,17 +353,20 @@ def test_magnet_near_the_path_is_rejected_then_recovered():
     # a dipole passed at 10 cm, 5 cm/s: its field falls as the cube of the distance
     near = ((0.1 / np.hypot(0.1, 0.05 * (s - 50.0))) ** 3)[:, None]
     m_dist = m + near * np.einsum("nij,j->ni", truth, np.array([60.0, 40.0, 20.0]))
-    p = RobustParams()
+    # at VQF's heading time constant (9 s) a believed field would do real harm
+    p = RobustParams(tau_mag_s=9.0)
     d, st = run_robust(t, g, a, m_dist, p)
     e = angle_error_deg(d, truth)
-    d_raw, _ = run_robust(t, g, a, m_dist, RobustParams(mag_norm_th=10.0, mag_dip_th_deg=90.0))
-    e_raw = angle_error_deg(d_raw, truth)
-    assert e_raw[4000:6000].max() > 10.0  # what the field would do if it were believed
+    believe = p.replace(mag_norm_th=10.0, mag_dip_th_deg=90.0)
+    e_raw = angle_error_deg(run_robust(t, g, a, m_dist, believe)[0], truth)
+    assert e_raw[4000:6000].max() > 10.0
     # what gets through is the fringe, where the norm and dip are still within bounds
     assert e[4000:6000].max() < 0.3 * e_raw[4000:6000].max()
     assert e[4000:6000].max() < 3.0
     assert st.counters["mag_gated"] > 300
     assert e[-1000:].max() < 0.6  # back on the magnetometer
+    d_def, _ = run_robust(t, g, a, m_dist)  # the defaults (slower heading) do better still
+    assert angle_error_deg(d_def, truth)[4000:6000].max() < e[4000:6000].max()
 
 
 def test_magnet_attached_to_the_body():
