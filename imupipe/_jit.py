@@ -20,6 +20,7 @@ __all__ = [
     "AUTO_NUMBA_MIN_SAMPLES",
     "auto_backend",
     "jit_kernel",
+    "jitable",
     "numba_available",
     "numba_started",
     "resolve_backend",
@@ -58,6 +59,26 @@ def resolve_backend(backend: str = "auto") -> str:
 AUTO_NUMBA_MIN_SAMPLES = 50_000
 
 _JITTED: dict = {}
+_PENDING: list = []
+_REGISTERED: set = set()
+
+
+def jitable(func):
+    """Mark ``func`` as a scalar helper that compiled kernels may call: it stays a plain
+    Python function (the ``python`` backend calls it as is), and is registered with
+    numba's ``register_jitable`` just before the first compilation, so importing a
+    module of helpers does not import numba."""
+    _PENDING.append(func)
+    return func
+
+
+def _register_jitables() -> None:
+    from numba.extending import register_jitable
+
+    for func in _PENDING:
+        if func not in _REGISTERED:
+            register_jitable(func)
+            _REGISTERED.add(func)
 
 
 def _jit(func):
@@ -67,6 +88,7 @@ def _jit(func):
     if compiled is None:
         import numba
 
+        _register_jitables()
         opts = {"nogil": True, "error_model": "numpy"}
         try:
             compiled = numba.njit(cache=True, **opts)(func)
