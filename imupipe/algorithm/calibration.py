@@ -26,6 +26,7 @@ import numpy as np
 __all__ = [
     "MeanOffsetEstimator",
     "apply_axis_sign",
+    "apply_matrix",
     "mag_ref_ok",
     "scale_affine",
     "scale_by",
@@ -65,6 +66,12 @@ def apply_axis_sign(x, sign) -> np.ndarray:
     if not np.all((s == 1.0) | (s == -1.0)):
         raise ValueError(f"axis signs must be +1 or -1, got {sign!r}")
     return np.asarray(x, dtype=np.float64) * s
+
+
+def apply_matrix(x, matrix) -> np.ndarray:
+    """``matrix · x`` for every row of ``x`` (``(n, 3)``): the optional full 3×3 models
+    of ``scale`` and ``offset`` (misalignment, soft iron)."""
+    return np.asarray(x, dtype=np.float64) @ np.asarray(matrix, dtype=np.float64).T
 
 
 def mag_ref_ok(mag_ref, limits=(679.15, 1607.05)) -> np.ndarray:

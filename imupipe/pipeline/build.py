@@ -141,9 +141,16 @@ def _validate_params(
     raw = dict(n.params)
     fields = cls.Params.model_fields
     preset_name = raw.get("preset")
+    preset_view = None
     if preset_name is not None and "preset" in fields:
-        section = registry.preset(str(preset_name), cls.name)
+        if _is_preset_path(str(preset_name)):  # preset: ./my_board.yaml (its own positions)
+            section, preset_view, diags = _preset_file_section(spec, registry, n, cls)
+            problems += diags
+        else:
+            section = registry.preset(str(preset_name), cls.name)
         if section is None:
+            if _is_preset_path(str(preset_name)):
+                return None  # reported by _preset_file_section
             hint = suggestion(str(preset_name), sorted(registry.presets))
             problems.append(
                 spec.diag(
@@ -157,8 +164,42 @@ def _validate_params(
         return cls.Params.model_validate(raw, context=context)
     except ValidationError as exc:
         for err in exc.errors():
-            problems.append(_param_diag(spec, n, cls, err))
+            loc = tuple(err["loc"])
+            if preset_view is not None and loc and loc[0] in section and loc[0] not in n.params:
+                problems.append(_param_diag(*preset_view, cls, err))  # where the preset says it
+            else:
+                problems.append(_param_diag(spec, n, cls, err))
         return None
+
+
+def _is_preset_path(name: str) -> bool:
+    from imupipe.presets.files import is_preset_path
+
+    return is_preset_path(name)
+
+
+def _preset_file_section(spec: GraphSpec, registry: Registry, n: NodeSpec, cls: type[Plugin]):
+    """(section or None, (spec, node) locating the preset file's keys, diagnostics)."""
+    from imupipe.presets.files import read_preset_file
+
+    name = str(n.params["preset"])
+    path = Path(name).expanduser()
+    if not path.is_absolute():
+        path = (Path.cwd() if "preset" in n.overridden else spec.base_dir) / path
+    if not path.is_file():
+        d = spec.diag(n.where(("preset",)), f"{_label(n)}: no preset file {path}")
+        return None, None, [d]
+    try:
+        shown = str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        shown = str(path)
+    pf, diags = read_preset_file(path, shown, registry.names("stage"))
+    if pf is None:
+        return None, None, diags
+    where = GraphSpec(file=shown, base_dir=path.parent)
+    node = NodeSpec(n.id, n.kind, pf.section_pos.get(cls.name, n.pos))
+    node.param_pos = {k[1:]: v for k, v in pf.param_pos.items() if k[0] == cls.name}
+    return pf.sections.get(cls.name, {}), (where, node), []
 
 
 def _param_diag(spec: GraphSpec, n: NodeSpec, cls: type[Plugin], err: dict) -> Diagnostic:

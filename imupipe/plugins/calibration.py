@@ -15,6 +15,7 @@ from pydantic import model_validator
 from imupipe.algorithm.calibration import (
     MeanOffsetEstimator,
     apply_axis_sign,
+    apply_matrix,
     mag_ref_ok,
     scale_affine,
     scale_with_ref,
@@ -31,6 +32,26 @@ from imupipe.plugins._common import as_float, per_axis
 SENSOR_FIELDS = ("accel", "gyro", "mag", "temp")
 _WIDTH = {"accel": 3, "gyro": 3, "mag": 3, "temp": 1}
 Vector = float | list[float]
+Matrix = list[list[float]]
+_MATRIX_HELP = (
+    "optional 3x3 matrix (rows) applied to the per-axis result: the full model "
+    "(misalignment, cross-axis scale, soft iron) that imupipe calibrate writes"
+)
+
+
+def _check_matrix(m: Matrix | None) -> Matrix | None:
+    if m is None:
+        return m
+    a = np.asarray(m, dtype=np.float64)
+    if a.shape != (3, 3):
+        raise ValueError(f"matrix: give 3 rows of 3 numbers (got shape {a.shape})")
+    if not np.isfinite(a).all() or abs(np.linalg.det(a)) < 1e-9:
+        raise ValueError("matrix: must be finite and invertible")
+    return m
+
+
+def _apply_matrix(x: np.ndarray, m: Matrix | None) -> np.ndarray:
+    return x if m is None else apply_matrix(x, m)
 
 
 # ------------------------------------------------------------------------- scale
@@ -40,6 +61,12 @@ class LinearScale(Params):
     lsb_per_unit: Vector = P(description="counts per unit; one value or one per axis")
     intercept: Vector = P(0.0, description="added after dividing (temperature: 36.53)")
     unit: str = P(description="unit of the result, e.g. g, deg/s, degC")
+    matrix: Matrix | None = P(None, description=_MATRIX_HELP + "; before the intercept")
+
+    @model_validator(mode="after")
+    def _matrix_ok(self):
+        _check_matrix(self.matrix)
+        return self
 
 
 class RefScale(Params):
@@ -49,6 +76,12 @@ class RefScale(Params):
         None, description="self-test limits (every ref axis strictly inside), warned about"
     )
     unit: str = P("au", description="unit of the result")
+    matrix: Matrix | None = P(None, description=_MATRIX_HELP)
+
+    @model_validator(mode="after")
+    def _matrix_ok(self):
+        _check_matrix(self.matrix)
+        return self
 
 
 class ScaleParams(Params):
@@ -77,6 +110,8 @@ class Scale(Stage):
             raise ValueError(
                 "scale: configure at least one of accel, gyro, mag, temp (or a preset)"
             )
+        if getattr(self.maps.get("temp"), "matrix", None) is not None:
+            raise ValueError("scale: temp has one axis; a matrix needs three")
         self.ref_out_of_limits = 0
 
     def required_fields(self) -> Mapping[str, tuple[str, ...]]:
@@ -100,7 +135,9 @@ class Scale(Stage):
             raw = batch.columns[name]
             if isinstance(m, RefScale):
                 ref = batch.columns[m.ref_field]
-                cols[name] = scale_with_ref(raw, ref, per_axis(m.gain, 3, "mag gain"))
+                cols[name] = _apply_matrix(
+                    scale_with_ref(raw, ref, per_axis(m.gain, 3, "mag gain")), m.matrix
+                )
                 if m.ref_limits is not None and len(batch):
                     self._check_ref(ref, m.ref_limits)
             else:
@@ -108,7 +145,10 @@ class Scale(Stage):
                 shape = (w,) if raw.ndim > 1 else ()
                 lsb = per_axis(m.lsb_per_unit, w, f"{name} lsb_per_unit").reshape(shape)
                 icp = per_axis(m.intercept, w, f"{name} intercept").reshape(shape)
-                cols[name] = scale_affine(raw, lsb, icp)
+                if m.matrix is None:
+                    cols[name] = scale_affine(raw, lsb, icp)
+                else:
+                    cols[name] = apply_matrix(scale_affine(raw, lsb, 0.0), m.matrix) + icp
         return batch.with_columns(cols)
 
     def _check_ref(self, ref: np.ndarray, limits: tuple[float, float]) -> None:
@@ -136,11 +176,25 @@ class FieldOffset(Params):
     unit: str | None = P(
         None, description="unit 'value' is in; the field must be in it (catches a wrong order)"
     )
+    matrix: Matrix | None = P(
+        None, description="optional 3x3 matrix (rows) applied after subtracting: "
+        "x' = matrix (x - offset) (soft iron; imupipe calibrate writes it)"
+    )
+    per_degc: Vector | None = P(
+        None, description="temperature drift: the offset is value + per_degc (temp - temp_ref); "
+        "needs a temp field in degC"
+    )
+    temp_ref: float | None = P(None, description="temperature (degC) at which 'value' holds")
 
     @model_validator(mode="after")
     def _one_of(self):
         if (self.value is None) == (self.mean_of_first is None):
             raise ValueError("give exactly one of 'value' and 'mean_of_first'")
+        if (self.per_degc is None) != (self.temp_ref is None):
+            raise ValueError("give both 'per_degc' and 'temp_ref', or neither")
+        if self.per_degc is not None and self.value is None:
+            raise ValueError("'per_degc' needs a fixed 'value'")
+        _check_matrix(self.matrix)
         return self
 
 
@@ -167,6 +221,9 @@ class Offset(Stage):
         self.offsets = {f: getattr(params, f) for f in SENSOR_FIELDS if getattr(params, f)}
         if not self.offsets:
             raise ValueError("offset: configure at least one of accel, gyro, mag, temp")
+        temp = self.offsets.get("temp")
+        if temp is not None and (temp.matrix is not None or temp.per_degc is not None):
+            raise ValueError("offset: temp takes neither a matrix nor per_degc")
         self.estimators = {
             f: MeanOffsetEstimator(o.mean_of_first, _WIDTH[f])
             for f, o in self.offsets.items()
@@ -176,7 +233,10 @@ class Offset(Stage):
         self.seen = 0
 
     def required_fields(self) -> Mapping[str, tuple[str, ...]]:
-        return {f: (o.unit,) if o.unit else () for f, o in self.offsets.items()}
+        needs = {f: (o.unit,) if o.unit else () for f, o in self.offsets.items()}
+        if any(o.per_degc is not None for o in self.offsets.values()):
+            needs.setdefault("temp", ("degC",))
+        return needs
 
     def output_schema(self, schema: Schema) -> Schema:
         fields = [schema[f].with_unit(schema[f].unit, FLOAT) for f in self.offsets]
@@ -190,10 +250,18 @@ class Offset(Stage):
 
     def _apply(self, batch: Batch) -> Batch:
         cols = {}
-        for name in self.offsets:
+        for name, o in self.offsets.items():
             off = self._offset(name)
             x = batch.columns[name]
-            cols[name] = subtract_offset(x, off if x.ndim > 1 else off[0])
+            if o.per_degc is not None:  # per-sample offset, (n, width)
+                temp = as_float(batch, "temp").reshape(-1, 1)
+                drift = per_axis(o.per_degc, _WIDTH[name], f"{name} per_degc")
+                off = off + (temp - o.temp_ref) * drift
+                if x.ndim == 1:
+                    off = off[:, 0]
+            elif x.ndim == 1:
+                off = off[0]
+            cols[name] = _apply_matrix(subtract_offset(x, off), o.matrix)
         return batch.with_columns(cols)
 
     def process(self, batch: Batch) -> Batch | None:
