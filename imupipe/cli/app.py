@@ -8,6 +8,7 @@ import typer
 
 from imupipe import __version__
 from imupipe.cli import (
+    calibrate,
     convert,
     emulate,
     evaluate,
@@ -57,6 +58,7 @@ app.add_typer(plugins.app, name="plugins")
 app.command("record")(record.record)
 app.command("emulate")(emulate.emulate)
 app.command("evaluate")(evaluate.evaluate)
+app.command("calibrate")(calibrate.calibrate)
 
 
 def command_tree(width: int | None = None) -> list[tuple[str, Any, Any]]:
