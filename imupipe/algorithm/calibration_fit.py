@@ -409,7 +409,7 @@ class Coverage:
                 "tip it nose up and nose down, turn it upside down)"
             )
         if self.empty:
-            parts.append(f"no field direction near {', '.join(self.empty)} (body axes)")
+            parts.append(f"no field direction near {', '.join(self.empty)} (sensor axes)")
         return "; ".join(parts)
 
 

@@ -24,6 +24,8 @@ MAX_SAMPLES = 2_000_000
 MAX_CONDITION = 1000.0
 #: fewer than this many distinct static orientations: no full accelerometer model
 MIN_FULL_ORIENTATIONS = 9
+#: the magnetometer is fitted on the longest motion if it lasts this long (seconds)
+MIN_ROTATION_S = 10.0
 
 
 @dataclass
@@ -201,6 +203,7 @@ class Calibration:
     warnings: list[str] = field(default_factory=list)
     accel_per_g: float = 1.0
     gyro_per_dps: float = 1.0
+    mag_span: tuple[int, int] = (0, 0)  # samples the mag fit used
 
     @property
     def ok(self) -> bool:
@@ -345,13 +348,35 @@ def _accel(cal: Calibration) -> None:
     cal.accel = {"full": full, "per-axis": per_axis}.get(want) or full or per_axis
 
 
+def _rotation(cal: Calibration) -> tuple[int, int]:
+    """The longest stretch of motion between static segments: the slow rotation."""
+    cuts = [0]
+    for s in cal.segments:
+        cuts += [s.start, s.stop]
+    cuts.append(len(cal.rec))
+    runs = [(cuts[i], cuts[i + 1]) for i in range(0, len(cuts), 2) if cuts[i + 1] - cuts[i] > 1]
+    if not runs:
+        return 0, len(cal.rec)
+    t = cal.rec.t_s
+    return max(runs, key=lambda r: t[r[1] - 1] - t[r[0]])
+
+
 def _mag(cal: Calibration) -> None:
     rec, opt = cal.rec, cal.options
     if rec.mag is None:
         if opt.mag_model in ("full", "per-axis"):
             cal.problems.append("magnetometer: the log has no mag field")
         return
-    x = rec.mag[np.isfinite(rec.mag).all(axis=1)]
+    a, b = _rotation(cal)
+    if (rec.t_s[b - 1] - rec.t_s[a]) < MIN_ROTATION_S:
+        a, b = 0, len(rec)
+        cal.warnings.append(
+            f"magnetometer: no motion of at least {MIN_ROTATION_S:g} s between the static "
+            "segments (the slow rotation); the fit uses every sample"
+        )
+    cal.mag_span = (a, b)
+    x = rec.mag[a:b]
+    x = x[np.isfinite(x).all(axis=1)]
     full = cf.fit_ellipsoid(x, model="full", convention="symmetric")
     full_ok = full is not None and full.condition < MAX_CONDITION
     per = cf.fit_ellipsoid(x, model="per-axis")
@@ -466,9 +491,10 @@ def report(cal: Calibration) -> list[str]:
     if m is not None:
         fit = m.fit
         cond = f"condition {fit.condition:.1f}"
+        a, b = cal.mag_span
         out.append(
-            f"magnetometer, {fit.model} ellipsoid fit on {m.samples:,} samples ({cond}), "
-            f"in {u.get('mag', '?')}:"
+            f"magnetometer, {fit.model} ellipsoid fit on {m.samples:,} samples from "
+            f"{rec.t_s[a]:.1f} s to {rec.t_s[b - 1]:.1f} s ({cond}), in {u.get('mag', '?')}:"
         )
         out.append(f"  hard iron     {_vec(fit.center)}")
         out.append(f"  field radius  {fit.radius:.3f}")

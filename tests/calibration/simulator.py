@@ -192,8 +192,12 @@ def trajectory_rotations(rate=50.0, seconds=60.0, still_s=6.0, seed=5):
     return np.array(omegas), np.array(rots)
 
 
-def record(board: Board, omegas: np.ndarray, rots: np.ndarray, rate=50.0, seed=2) -> dict:
-    """Raw counts of the board along a rotation history (columns of a raw CSV)."""
+def record(
+    board: Board, omegas: np.ndarray, rots: np.ndarray, rate=50.0, seed=2, *,
+    gyro_per_dps: float = GYRO_LSB, counts: bool = True,
+) -> dict:  # fmt: skip
+    """Raw counts of the board along a rotation history (columns of a raw CSV); with
+    ``counts=False`` unrounded values, gyro in ``gyro_per_dps`` units (a physical log)."""
     rng = np.random.default_rng(seed)
     n = len(omegas)
     dcm = np.transpose(rots, (0, 2, 1))  # world -> body
@@ -204,10 +208,12 @@ def record(board: Board, omegas: np.ndarray, rots: np.ndarray, rate=50.0, seed=2
     accel = a @ board.accel_s.T + board.accel_b + rng.normal(0, board.accel_noise, (n, 3))
     temp_c = np.linspace(*board.temp_c, n)
     bias = board.gyro_bias + np.outer(temp_c - 30.0, board.gyro_drift)
-    gyro = GYRO_LSB * (np.degrees(omegas) + bias + rng.normal(0, board.gyro_noise, (n, 3)))
+    gyro = gyro_per_dps * (np.degrees(omegas) + bias + rng.normal(0, board.gyro_noise, (n, 3)))
     m_sensor = (dcm @ mw) * MAG_SIGN * board.mag_counts
     mag = m_sensor @ board.mag_w.T + board.mag_h + rng.normal(0, board.mag_noise, (n, 3))
     t_ns = np.round(np.arange(1, n + 1) * 1e9 / rate).astype(np.int64)
+    if not counts:
+        return {"t_ns": t_ns, "accel": accel, "gyro": gyro, "mag": mag, "temp": temp_c, "dcm": dcm}
     return {
         "t_ns": t_ns,
         "accel": np.round(accel).astype(np.int64),
@@ -219,21 +225,25 @@ def record(board: Board, omegas: np.ndarray, rots: np.ndarray, rate=50.0, seed=2
     }
 
 
-def write_raw_csv(path: Path, rec: dict) -> Path:
-    """The canonical raw CSV (the header of examples/data/synth-a.raw.csv)."""
+def write_raw_csv(path: Path, rec: dict, units: dict | None = None) -> Path:
+    """The canonical CSV (the header of examples/data/synth-a.raw.csv); ``units`` per
+    field (default lsb, integer values), e.g. ``{"accel": "m/s^2", ...}``."""
+    units = units or {}
     cols = ["t_ns"]
-    data = [rec["t_ns"][:, None]]
+    data = [rec["t_ns"][:, None].astype(np.float64)]
     for f in ("accel", "gyro", "mag", "mag_ref"):
-        cols += [f"{f}_{a} [lsb]" for a in "xyz"]
-        data.append(rec[f])
-    cols.append("temp [lsb]")
+        if f in rec:
+            cols += [f"{f}_{a} [{units.get(f, 'lsb')}]" for a in "xyz"]
+            data.append(rec[f])
+    cols.append(f"temp [{units.get('temp', 'lsb')}]")
     data.append(rec["temp"][:, None])
     rows = np.concatenate(data, axis=1)
     path = Path(path)
     with path.open("w", encoding="utf-8") as fh:
         fh.write(",".join(cols) + "\n")
         for row in rows:
-            fh.write(",".join(str(int(v)) for v in row) + "\n")
+            values = [repr(float(v)) if units else str(int(v)) for v in row[1:]]
+            fh.write(",".join([str(int(row[0])), *values]) + "\n")
     return path
 
 
