@@ -34,7 +34,7 @@ FIELDS = ("accel", "gyro", "mag", "mag_ref", "temp")
 
 @dataclass
 class GuidedOptions:
-    samples: int = 250  # still samples per face
+    samples: int = 200  # still samples per face
     window: int = 25  # samples the stillness is judged over
     gyro_still_dps: float = 3.0
     accel_still_g: float = 0.02
@@ -88,6 +88,7 @@ class Guided:
         self.clock = clock
         self._shown = 0.0
         self._line = ""
+        self._stream = self._samples()
 
     # ------------------------------------------------------------------ output
     def say(self, text: str) -> None:
@@ -109,23 +110,33 @@ class Guided:
             self.out.write("\n")
             self._line = ""
 
-    def _next(self, what: str):
-        while True:
-            try:
-                chunk = next(self.it)
-            except StopIteration:
-                raise DataError(f"the board stopped sending during {what}") from None
-            if len(chunk):
-                missing = [f for f in ("accel", "gyro") if f not in chunk.columns]
-                if missing:
-                    raise DataError(
-                        f"the board sends no {', '.join(missing)}: calibrate reads the raw "
-                        "dialect (firmware/arduimu_raw)"
-                    )
-                self.data.add(chunk)
-                if self.data.n > self.o.max_samples:
-                    raise DataError(f"more than {self.o.max_samples:,} samples received")
-                return chunk
+    def _samples(self) -> Iterator[tuple[int, int, np.ndarray, np.ndarray]]:
+        """(index, t_ns, accel, gyro) of every sample received, one at a time (a chunk
+        may hold the end of one step and the start of the next)."""
+        for chunk in self.it:
+            if not len(chunk):
+                continue
+            missing = [f for f in ("accel", "gyro") if f not in chunk.columns]
+            if missing:
+                raise DataError(
+                    f"the board sends no {', '.join(missing)}: calibrate reads the raw "
+                    "dialect (firmware/arduimu_raw)"
+                )
+            first = self.data.n
+            self.data.add(chunk)
+            if self.data.n > self.o.max_samples:
+                raise DataError(f"more than {self.o.max_samples:,} samples received")
+            a = np.asarray(chunk.columns["accel"], dtype=np.float64) / self.o.accel_per_g
+            g = np.asarray(chunk.columns["gyro"], dtype=np.float64) / self.o.gyro_per_dps
+            t = np.asarray(chunk.t_ns)
+            for k in range(len(a)):
+                yield first + k, int(t[k]), a[k], g[k]
+
+    def _next(self, what: str) -> tuple[int, int, np.ndarray, np.ndarray]:
+        try:
+            return next(self._stream)
+        except StopIteration:
+            raise DataError(f"the board stopped sending during {what}") from None
 
     # ------------------------------------------------------------------ steps
     def run(self) -> Collected:
@@ -150,37 +161,25 @@ class Guided:
 
     def _hold(self, name: str, axis: int, up: bool) -> None:
         o = self.o
-        acc: list[np.ndarray] = []
-        gyr: list[np.ndarray] = []
-        count = 0
+        acc = np.zeros((o.window, 3))
+        gyr = np.zeros(o.window)
+        seen = count = 0
         while count < o.samples:
-            chunk = self._next(f"'{name}'")
-            a = np.asarray(chunk.columns["accel"], dtype=np.float64) / o.accel_per_g
-            g = np.asarray(chunk.columns["gyro"], dtype=np.float64) / o.gyro_per_dps
-            for k in range(len(a)):
-                acc.append(a[k])
-                gyr.append(g[k])
-                if len(acc) > o.window:
-                    acc.pop(0)
-                    gyr.pop(0)
-                wa, wg = np.array(acc), np.array(gyr)
-                still = (
-                    len(acc) >= o.window
-                    and wa.std(axis=0).max() < o.accel_still_g
-                    and np.linalg.norm(wg, axis=1).mean() < o.gyro_still_dps
-                )
-                mean = wa.mean(axis=0)
-                i = int(np.argmax(np.abs(mean)))
-                right = i == axis and (mean[i] > 0) == up
-                if still and right:
-                    count += 1
-                elif count:
-                    count = 0
-                if count >= o.samples:
-                    break
-            if not right:
-                seen = f"{'XYZ'[i]} {'up' if mean[i] > 0 else 'down'}"
-                state = f"{seen} is up/down, not {name}"
+            _, _, a, g = self._next(f"'{name}'")
+            acc[seen % o.window] = a
+            gyr[seen % o.window] = np.linalg.norm(g)
+            seen += 1
+            still = (
+                seen >= o.window
+                and acc.std(axis=0).max() < o.accel_still_g
+                and gyr.mean() < o.gyro_still_dps
+            )
+            mean = acc.mean(axis=0)
+            i = int(np.argmax(np.abs(mean)))
+            right = i == axis and (mean[i] > 0) == up
+            count = count + 1 if still and right else 0
+            if not right and seen >= o.window:
+                state = f"seeing {'XYZ'[i]} {'up' if mean[i] > 0 else 'down'}, not {name}"
             else:
                 state = "still" if still else "moving"
             self.live(f"  {name}: {state:<24s} {o.samples - count:5d} samples to go")
@@ -189,26 +188,24 @@ class Guided:
 
     def _rotate(self) -> None:
         o = self.o
-        start = self.data.n
-        t0 = None
+        idx, t_ns, _, _ = self._next("the rotation")
+        start, t0 = idx, t_ns
         last_fit = -1e9
         frac = 0.0
         while True:
-            chunk = self._next("the rotation")
-            t = float(np.asarray(chunk.t_ns)[-1]) / 1e9
-            t0 = t if t0 is None else t0
-            elapsed = t - t0
+            idx, t_ns, _, _ = self._next("the rotation")
+            elapsed = (t_ns - t0) / 1e9
             if elapsed - last_fit >= 1.0:
                 last_fit = elapsed
-                frac = self._coverage(start)
+                frac = self._coverage(start, idx + 1)
             self.live(f"  rotation: {elapsed:5.1f} s, coverage {100 * frac:3.0f} % "
                       f"(target {100 * o.coverage:.0f} %)")  # fmt: skip
             if (frac >= o.coverage and elapsed >= o.min_rotation_s) or elapsed >= o.max_rotation_s:
                 self.live(f"  rotation: {elapsed:5.1f} s, coverage {100 * frac:3.0f} %", force=True)
                 return
 
-    def _coverage(self, start: int) -> float:
-        mag = np.concatenate(self.data.cols["mag"])[start:].astype(np.float64)
+    def _coverage(self, start: int, stop: int) -> float:
+        mag = np.concatenate(self.data.cols["mag"])[start:stop].astype(np.float64)
         if len(mag) < 20:
             return 0.0
         fit = cf.fit_ellipsoid(mag, model="per-axis")

@@ -48,7 +48,7 @@ def calibrate(
     ] = False,
     samples: Annotated[
         int, typer.Option(min=20, help="--port: still samples to collect per face")
-    ] = 250,
+    ] = 200,
     coverage_target: Annotated[
         float,
         typer.Option(min=0.1, max=1.0, help="--port: sphere coverage that ends the rotation"),
