@@ -27,16 +27,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = [
+    "Coverage",
     "EllipsoidFit",
     "FaceFit",
     "GyroBias",
-    "Coverage",
     "Segment",
     "face_name",
-    "off_axis_deg",
     "fit_ellipsoid",
     "gyro_bias",
     "moving_std",
+    "off_axis_deg",
     "six_face",
     "sphere_coverage",
     "static_segments",
@@ -158,7 +158,7 @@ def static_segments(
     dt = float(np.median(np.diff(t)))
     if not dt > 0:
         return []
-    w = max(int(round(window_s / dt)), 3)
+    w = max(round(window_s / dt), 3)
     still = still_mask(
         np.asarray(gyro, dtype=np.float64) / gyro_per_dps,
         np.asarray(accel, dtype=np.float64) / accel_per_g,
@@ -295,7 +295,9 @@ def fit_ellipsoid(
     u = (x - mu) / s
     X, Y, Z = u.T
     if model == "full":
-        D = np.column_stack([X * X, Y * Y, Z * Z, 2 * X * Y, 2 * X * Z, 2 * Y * Z, 2 * X, 2 * Y, 2 * Z])
+        D = np.column_stack(
+            [X * X, Y * Y, Z * Z, 2 * X * Y, 2 * X * Z, 2 * Y * Z, 2 * X, 2 * Y, 2 * Z]
+        )
     elif model == "per-axis":
         D = np.column_stack([X * X, Y * Y, Z * Z, 2 * X, 2 * Y, 2 * Z])
     else:
@@ -323,9 +325,7 @@ def fit_ellipsoid(
     det = float(np.linalg.det(F))
     shape = F / np.cbrt(det)  # det 1
     radius = s * float(np.cbrt(det)) ** -1  # |shape (u − c)| = 1/cbrt(det) in u units
-    fit = EllipsoidFit(
-        center=mu + s * c, matrix=shape, radius=radius, condition=cond, model=model
-    )
+    fit = EllipsoidFit(center=mu + s * c, matrix=shape, radius=radius, condition=cond, model=model)
     r = np.linalg.norm(fit.apply(x), axis=1) / fit.radius - 1.0
     fit.residual = float(np.sqrt(np.mean(r * r)))
     return fit
@@ -346,9 +346,7 @@ class GyroBias:
     temp_span: float = 0.0
 
 
-def gyro_bias(
-    segments: list[Segment], *, min_temp_span: float = 3.0
-) -> GyroBias | None:
+def gyro_bias(segments: list[Segment], *, min_temp_span: float = 3.0) -> GyroBias | None:
     """Sample-weighted mean of the segment means; when the segments' temperatures span
     at least ``min_temp_span`` °C (and there are three or more), a weighted straight
     line per axis instead, ``bias`` then being its value at the mean temperature."""
@@ -421,7 +419,9 @@ def sphere_coverage(v: np.ndarray, *, cells: int = 48, min_per_cell: int = 3) ->
     nrm = np.linalg.norm(x, axis=1)
     u = x[nrm > 0] / nrm[nrm > 0, None]
     if len(u) < 3:
-        return Coverage(0.0, cells, 0.0, np.array([0.0, 0.0, 1.0]), ["+X", "-X", "+Y", "-Y", "+Z", "-Z"])
+        return Coverage(
+            0.0, cells, 0.0, np.array([0.0, 0.0, 1.0]), ["+X", "-X", "+Y", "-Y", "+Z", "-Z"]
+        )
     centres = _fibonacci_sphere(cells)
     counts = np.zeros(cells, dtype=np.int64)
     for i in range(0, len(u), 65536):  # bounded memory

@@ -63,7 +63,9 @@ class Collected:
 
     def columns(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         t = np.concatenate(self.t_ns) if self.t_ns else np.empty(0, np.int64)
-        out = {f: np.concatenate(v) for f, v in self.cols.items() if v and sum(map(len, v)) == len(t)}
+        out = {
+            f: np.concatenate(v) for f, v in self.cols.items() if v and sum(map(len, v)) == len(t)
+        }
         return t, out
 
 

@@ -136,4 +136,3 @@ def _temp_ready(cal: Calibration, base_scale: dict) -> bool:
     """A graph using the preset will have temp in degC at the offset stage."""
     u = cal.rec.units.get("temp")
     return u == "degC" or (u == "lsb" and "temp" in base_scale)
-

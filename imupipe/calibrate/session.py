@@ -16,7 +16,7 @@ import numpy as np
 
 from imupipe.algorithm import calibration_fit as cf
 from imupipe.errors import ConfigError, DataError
-from imupipe.pipeline.units import STANDARD_GRAVITY, can_convert, factor
+from imupipe.pipeline.units import can_convert, factor
 
 #: the most samples a recording may have (about 11 h at 50 Hz; memory stays below 1 GB)
 MAX_SAMPLES = 2_000_000
@@ -145,7 +145,9 @@ def load_recording(path: Path, max_samples: int = MAX_SAMPLES) -> Recording:
         raise DataError(f"{path}: the log has no rows")
     b = Batch.concat(batches)
     units = {f.name: f.unit for f in schema.fields}
-    return recording_from_columns(np.asarray(b.t_ns), dict(b.columns), dict(b.present), units, str(path))
+    return recording_from_columns(
+        np.asarray(b.t_ns), dict(b.columns), dict(b.present), units, str(path)
+    )
 
 
 # ------------------------------------------------------------------ options, result
@@ -212,6 +214,7 @@ class Calibration:
 
 def nominal_factors(rec: Recording, base: dict | None, options: Options) -> tuple[float, float]:
     """Log units per g and per °/s, for the stillness thresholds only."""
+
     def nominal(field_name: str, override, physical: str, default: float) -> float:
         unit = rec.units.get(field_name, "")
         if unit == "lsb":
@@ -252,7 +255,9 @@ def temperature_c(rec: Recording, base: dict | None, options: Options) -> np.nda
     return None
 
 
-def analyse(rec: Recording, options: Options | None = None, base: dict | None = None) -> Calibration:
+def analyse(
+    rec: Recording, options: Options | None = None, base: dict | None = None
+) -> Calibration:
     """Every fit the recording allows; ``problems`` says why no preset may be written."""
     opt = options or Options()
     cal = Calibration(rec, opt)
@@ -457,10 +462,9 @@ def report(cal: Calibration) -> list[str]:
         axes = np.linalg.inv(a.matrix)  # the sensor's axes in the body frame (rows)
         axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
         mis = np.degrees(np.arcsin(np.clip(axes, -1, 1)))
-        out.append(
-            "  misalignment  "
-            + ", ".join(f"{AX[i]}{AX[j]} {mis[i, j]:+.2f} deg" for i in range(3) for j in range(3) if i > j)
-        )  # fmt: skip
+        pairs = [(i, j) for i in range(3) for j in range(3) if i > j]
+        angles = ", ".join(f"{AX[i]}{AX[j]} {mis[i, j]:+.2f} deg" for i, j in pairs)
+        out.append(f"  misalignment  {angles}")
     if a is not None:
         more = (
             f" (six faces: {a.per_axis_residual_mg:.2f} mg)"

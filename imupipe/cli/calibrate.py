@@ -129,7 +129,9 @@ def calibrate(
             min_temp_span=min_temp_span,
         )
         if port is not None:
-            rec = _guided(port, baud, yes, samples, coverage_target, max_rotation, save, base_preset)
+            rec = _guided(
+                port, baud, yes, samples, coverage_target, max_rotation, save, base_preset
+            )
         else:
             if not log.exists():
                 raise ConfigError(f"no such log: {log}")
@@ -154,9 +156,12 @@ def calibrate(
             header=[
                 f"Calibration of one board, by imupipe calibrate from {rec.source}.",
                 "Use it in a graph: preset: ./" + output.name + " (relative to the graph).",
-                *([f"Sections other than scale and offset come from the {base} preset."]
-                  if rec.raw else ["Residual errors of a log in physical units."]),
-            ],  # fmt: skip
+                *(
+                    [f"Sections other than scale and offset come from the {base} preset."]
+                    if rec.raw
+                    else ["Residual errors of a log in physical units."]
+                ),
+            ],
             notes=notes,
         )
         _write_atomic(output, text)

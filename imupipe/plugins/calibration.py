@@ -177,12 +177,14 @@ class FieldOffset(Params):
         None, description="unit 'value' is in; the field must be in it (catches a wrong order)"
     )
     matrix: Matrix | None = P(
-        None, description="optional 3x3 matrix (rows) applied after subtracting: "
-        "x' = matrix (x - offset) (soft iron; imupipe calibrate writes it)"
+        None,
+        description="optional 3x3 matrix (rows) applied after subtracting: "
+        "x' = matrix (x - offset) (soft iron; imupipe calibrate writes it)",
     )
     per_degc: Vector | None = P(
-        None, description="temperature drift: the offset is value + per_degc (temp - temp_ref); "
-        "needs a temp field in degC"
+        None,
+        description="temperature drift: the offset is value + per_degc (temp - temp_ref); "
+        "needs a temp field in degC",
     )
     temp_ref: float | None = P(None, description="temperature (degC) at which 'value' holds")
 

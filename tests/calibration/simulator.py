@@ -76,7 +76,12 @@ class Board:
             "scale": {"accel": {"lsb_per_unit": self.accel_k.tolist(), "matrix": m.tolist()}},
             "offset": {
                 "accel": {"value": (m @ (self.accel_b / self.accel_k)).tolist(), "unit": "g"},
-                "gyro": {"value": (self.gyro_bias + self.gyro_drift * (np.mean(self.temp_c) - 30)).tolist(), "unit": "deg/s"},
+                "gyro": {
+                    "value": (
+                        self.gyro_bias + self.gyro_drift * (np.mean(self.temp_c) - 30)
+                    ).tolist(),
+                    "unit": "deg/s",
+                },
                 "mag": {"value": (d * self.mag_h).tolist(), "matrix": soft.tolist(), "unit": "au"},
             },
         }
@@ -103,9 +108,13 @@ def _log(r: np.ndarray) -> np.ndarray:
     if th < 1e-9:
         return np.zeros(3)
     if th > math.pi - 1e-6:
-        w, v = np.linalg.eigh((r + np.eye(3)) / 2)
+        _, v = np.linalg.eigh((r + np.eye(3)) / 2)
         return v[:, -1] * th
-    return th / (2 * math.sin(th)) * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return (
+        th
+        / (2 * math.sin(th))
+        * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    )
 
 
 SIX = [(2, True), (2, False), (0, True), (0, False), (1, True), (1, False)]

@@ -275,10 +275,23 @@ def test_guided_session_against_the_emulator(work, board, tmp_path, scripted):
     k = np.array(p["scale"]["accel"]["lsb_per_unit"])
     assert np.abs(k / board.accel_k - 1).max() < 0.002
     bias = np.array(p["offset"]["gyro"]["value"])
-    assert np.abs(bias - board.gyro_bias - board.gyro_drift * (p["offset"]["gyro"]["temp_ref"] - 30)).max() < 0.05
+    assert (
+        np.abs(
+            bias - board.gyro_bias - board.gyro_drift * (p["offset"]["gyro"]["temp_ref"] - 30)
+        ).max()
+        < 0.05
+    )
     # the saved session calibrates offline to the same preset
     r2 = cli("calibrate", "live.csv", "-o", "again.yaml", cwd=tmp_path)
     assert r2.exit_code == 0, r2.output
-    strip = [ln for ln in (tmp_path / "again.yaml").read_text().splitlines() if not ln.startswith("#") and "description" not in ln]
-    want = [ln for ln in (tmp_path / "live.yaml").read_text().splitlines() if not ln.startswith("#") and "description" not in ln]
+    strip = [
+        ln
+        for ln in (tmp_path / "again.yaml").read_text().splitlines()
+        if not ln.startswith("#") and "description" not in ln
+    ]
+    want = [
+        ln
+        for ln in (tmp_path / "live.yaml").read_text().splitlines()
+        if not ln.startswith("#") and "description" not in ln
+    ]
     assert strip[2:] == want[2:]
