@@ -200,6 +200,7 @@ class FaceFit:
     offset: np.ndarray  # input units
     scale: np.ndarray  # input units per g
     faces: dict[str, np.ndarray]  # face -> mean reading used
+    used: list[int] = field(default_factory=list)  # indices of the segments used
 
 
 def off_axis_deg(v: np.ndarray) -> float:
@@ -208,17 +209,21 @@ def off_axis_deg(v: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(u.max() / np.linalg.norm(u), -1.0, 1.0))))
 
 
-def _pick_faces(segments: list[Segment], center: np.ndarray) -> dict[str, np.ndarray]:
+def _pick_faces(
+    segments: list[Segment], center: np.ndarray
+) -> tuple[dict[str, np.ndarray], list[int]]:
     faces: dict[str, np.ndarray] = {}
+    used: list[int] = []
     for name in (f"{a} {s}" for a in AXES for s in ("up", "down")):
-        segs = [s for s in segments if face_name(s.accel - center) == name]
-        if not segs:
+        idx = [i for i, s in enumerate(segments) if face_name(s.accel - center) == name]
+        if not idx:
             continue
-        tilt = np.array([off_axis_deg(s.accel - center) for s in segs])
-        segs = [s for s, d in zip(segs, tilt, strict=True) if d <= tilt.min() + FACE_PICK_DEG]
-        w = np.array([s.samples for s in segs], dtype=np.float64)
-        faces[name] = np.average(np.stack([s.accel for s in segs]), axis=0, weights=w)
-    return faces
+        tilt = np.array([off_axis_deg(segments[i].accel - center) for i in idx])
+        idx = [i for i, d in zip(idx, tilt, strict=True) if d <= tilt.min() + FACE_PICK_DEG]
+        w = np.array([segments[i].samples for i in idx], dtype=np.float64)
+        faces[name] = np.average(np.stack([segments[i].accel for i in idx]), axis=0, weights=w)
+        used += idx
+    return faces, sorted(used)
 
 
 def six_face(segments: list[Segment]) -> tuple[FaceFit | None, list[str]]:
@@ -228,14 +233,14 @@ def six_face(segments: list[Segment]) -> tuple[FaceFit | None, list[str]]:
     by samples), so a tilted pose near a face does not bias it."""
     center = np.zeros(3)
     for _ in range(2):
-        faces = _pick_faces(segments, center)
+        faces, used = _pick_faces(segments, center)
         missing = [f"{a} {s}" for a in AXES for s in ("up", "down") if f"{a} {s}" not in faces]
         if missing:
             return None, missing
         up = np.array([faces[f"{a} up"][i] for i, a in enumerate(AXES)])
         down = np.array([faces[f"{a} down"][i] for i, a in enumerate(AXES)])
         center = (up + down) / 2
-    return FaceFit(offset=center, scale=(up - down) / 2, faces=faces), []
+    return FaceFit(offset=center, scale=(up - down) / 2, faces=faces, used=used), []
 
 
 # ----------------------------------------------------------------------- ellipsoid

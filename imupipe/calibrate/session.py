@@ -435,16 +435,16 @@ def report(cal: Calibration) -> list[str]:
         f"static segments (gyro < {opt.gyro_still_dps:g} deg/s, accel spread < "
         f"{opt.accel_still_g:g} g, at least {opt.min_still_s:g} s): {len(cal.segments)}"
     )
-    used_faces = {}
-    if cal.faces is not None:
-        for name, m in cal.faces.faces.items():
-            used_faces[tuple(np.round(m, 9))] = name
-    for i, s in enumerate(cal.segments, 1):
-        temp = f"  {s.temp:6.2f} degC" if s.temp is not None else ""
+    six = set(cal.faces.used) if cal.faces is not None else set()
+    full = cal.accel is not None and cal.accel.model == "full"
+    out.append("    #     start   length  face      off axis  temperature  used for")
+    for i, s in enumerate(cal.segments):
+        temp = f"{s.temp:6.2f} degC" if s.temp is not None else "      -    "
         tilt = cf.off_axis_deg(s.accel - (cal.faces.offset if cal.faces else 0))
+        used = [u for u, yes in (("six faces", i in six), ("full", full), ("gyro", True)) if yes]
         out.append(
-            f"  {i:3d}  {s.t0_s:8.2f} s  {s.duration_s:6.2f} s  {s.face:8s} "
-            f"{tilt:5.1f} deg off axis{temp}"
+            f"  {i + 1:3d}  {s.t0_s:7.2f} s {s.duration_s:5.2f} s  {s.face:8s} "
+            f"{tilt:5.1f} deg  {temp}  {', '.join(used)}"
         )
     a = cal.accel
     if cal.faces is not None:

@@ -232,6 +232,17 @@ def test_physical_units_log_gets_an_offset_preset(tmp_path):
     assert abs(np.linalg.norm(acc[still], axis=1).mean() - g0) < 0.005
     assert np.abs(np.degrees(gyr[still].mean(axis=0))).max() < 0.05
 
+    # the same log as MCAP (sensor_msgs topics) through the mcap source
+    res = cli("convert", "imu.csv", "imu.mcap", cwd=tmp_path)
+    assert res.exit_code == 0, res.output
+    res = cli("calibrate", "imu.mcap", "-o", "from_mcap.yaml", cwd=tmp_path)
+    assert res.exit_code == 0, res.output
+    q = _read_yaml(tmp_path / "from_mcap.yaml")["offset"]
+    for f in ("accel", "gyro"):
+        assert q[f]["unit"] == p["offset"][f]["unit"]
+        np.testing.assert_allclose(q[f]["value"], p["offset"][f]["value"], rtol=1e-6, atol=1e-9)
+    assert "mag" in q
+
 
 # ------------------------------------------------------------------ guided, live
 
