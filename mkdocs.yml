@@ -51,6 +51,7 @@ nav:
       - Architecture: architecture.md
       - Algorithm: algorithm.md
       - Serial and the board: serial.md
+      - Calibrating your board: calibration.md
       - Log formats: formats.md
       - Accuracy: accuracy.md
       - Scaling: scaling.md

@@ -33,6 +33,10 @@ SENSOR_FIELDS = ("accel", "gyro", "mag", "temp")
 _WIDTH = {"accel": 3, "gyro": 3, "mag": 3, "temp": 1}
 Vector = float | list[float]
 Matrix = list[list[float]]
+_PRESET_HELP = (
+    "fill in a preset: a name (arduimu_v3) or a file (./my_board.yaml, relative to the "
+    "graph; imupipe calibrate writes one)"
+)
 _MATRIX_HELP = (
     "optional 3x3 matrix (rows) applied to the per-axis result: the full model "
     "(misalignment, cross-axis scale, soft iron) that imupipe calibrate writes"
@@ -85,7 +89,7 @@ class RefScale(Params):
 
 
 class ScaleParams(Params):
-    preset: str | None = P(None, description="fill in a preset's constants, e.g. arduimu_v3")
+    preset: str | None = P(None, description=_PRESET_HELP)
     accel: LinearScale | None = P(None, description="accelerometer: lsb -> g or m/s^2")
     gyro: LinearScale | None = P(None, description="gyroscope: lsb -> deg/s or rad/s")
     mag: RefScale | LinearScale | None = P(None, description="magnetometer: ratio to mag_ref")
@@ -201,7 +205,7 @@ class FieldOffset(Params):
 
 
 class OffsetParams(Params):
-    preset: str | None = P(None, description="fill in a preset's constants, e.g. arduimu_v3")
+    preset: str | None = P(None, description=_PRESET_HELP)
     accel: FieldOffset | None = None
     gyro: FieldOffset | None = None
     mag: FieldOffset | None = None
@@ -303,7 +307,7 @@ Signs = list[int]
 
 
 class AxisSignParams(Params):
-    preset: str | None = P(None, description="fill in a preset's signs, e.g. arduimu_v3")
+    preset: str | None = P(None, description=_PRESET_HELP)
     accel: Signs | None = P(None, description="+1 or -1 per axis")
     gyro: Signs | None = P(None, description="+1 or -1 per axis (gyro stays the physical rate)")
     mag: Signs | None = P(None, description="+1 or -1 per axis")
