@@ -213,6 +213,7 @@ def _guided(port, baud, yes, samples, coverage, max_rotation, save, base_preset)
 
     reader = SerialReader(port, baud, "raw", timeout_s=10.0, reconnect=False)
     try:
+        reader.open()  # a wrong port fails before the first prompt
         err(f"imupipe: guided calibration on {port}")
         session = Guided(reader, sys.stderr, None if yes else wait_enter, gopts)
         data = session.run()
