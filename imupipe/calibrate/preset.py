@@ -21,9 +21,13 @@ from imupipe.pipeline.units import factor
 __all__ = ["preset_sections"]
 
 
-def _r(v, digits: int = 9):
+def _r(v, digits: int = 10):
+    """Plain floats (nested lists) with ``digits`` significant digits: readable, and far
+    below any fit's uncertainty whatever the unit (a field in tesla is 1e-5)."""
     a = np.asarray(v, dtype=np.float64)
-    return np.round(a, digits).tolist()
+    if a.ndim == 0:
+        return float(f"{float(a):.{digits}g}")
+    return [_r(x, digits) for x in a]
 
 
 def _g_in(unit: str) -> float:
@@ -55,7 +59,7 @@ def preset_sections(cal: Calibration, base: dict | None, base_name: str) -> tupl
     if a is not None:
         u = units["accel"]
         if u == "lsb":
-            entry = {"lsb_per_unit": _r(a.scale, 4), "unit": "g"}
+            entry = {"lsb_per_unit": _r(a.scale, 8), "unit": "g"}
             if a.matrix is not None:
                 entry["matrix"] = _r(a.matrix)
                 notes[("scale", "accel", "matrix")] = "misalignment (full model, rows)"

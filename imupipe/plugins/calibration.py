@@ -261,6 +261,7 @@ class Offset(Stage):
             x = batch.columns[name]
             if o.per_degc is not None:  # per-sample offset, (n, width)
                 temp = as_float(batch, "temp").reshape(-1, 1)
+                temp = np.where(np.isfinite(temp), temp, o.temp_ref)  # no reading: no drift
                 drift = per_axis(o.per_degc, _WIDTH[name], f"{name} per_degc")
                 off = off + (temp - o.temp_ref) * drift
                 if x.ndim == 1:

@@ -3,7 +3,8 @@
 A preset is a mapping with one key per stage (``scale``, ``offset``, ``axis_sign``,
 ``declination``, ``dcm_init``, ``propagate``), each holding that stage's parameters, so
 a stage does ``params = {**preset[stage], **explicit}``. Other top-level keys
-(``imupipe_preset``, ``name``, ``description``) are metadata.
+(``imupipe_preset``, ``name``, ``description``) are metadata. A graph may also name a
+preset file by path (``preset: ./my_board.yaml``, read by :mod:`imupipe.presets.files`).
 """
 
 from __future__ import annotations
