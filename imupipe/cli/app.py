@@ -68,6 +68,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "evaluate",
         "Score an orientation estimate against ground truth (BROAD metric); print a table.",
     ),
+    "calibrate": (
+        "imupipe.cli.calibrate",
+        "calibrate",
+        "Find a board's calibration constants and write them as a preset file.",
+    ),
 }
 
 
