@@ -15,10 +15,12 @@ from pydantic import Field as ParamField
 
 from imupipe.algorithm.dcm import auto_backend
 from imupipe.formats import log_streams as ls
+from imupipe.formats import transforms as tf
 from imupipe.formats.mcap_read import Channel, McapError, McapScan, MessageBlock
 from imupipe.formats.mcap_write import McapLogWriter
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
+from imupipe.errors import SchemaMismatch
 from imupipe.pipeline.build import ParamError
 from imupipe.plugins._logplugins import LogSink, LogSource
 
@@ -261,6 +263,11 @@ class McapSinkParams(ls.LogSinkParams):
         description="close the chunk and flush the file every this many seconds (a live "
         "recording that crashes loses at most this much); null: only when a chunk is full",
     )
+    transforms: bool = ParamField(
+        False,
+        description="also write the orientation (dcm) as tf2_msgs/msg/TFMessage on /tf "
+        "(world -> frame_id, ENU world), which Foxglove's 3D panel shows as a turning frame",
+    )
 
 
 class McapSink(LogSink):
@@ -292,7 +299,25 @@ class McapSink(LogSink):
         w.open()
         for topic in plan.topics:
             w.add_channel(topic, metadata=plan.channel_metadata(topic))
+        if p.transforms:
+            w.add_channel(tf.TF_TOPIC, tf.TF_TYPE)
         return w
+
+    # transforms: true (docs/viewing.md)
+    def accept(self, schemas) -> None:
+        super().accept(schemas)
+        assert self.plan is not None
+        if self.params.transforms and "dcm" not in self.plan.schema:
+            raise SchemaMismatch(
+                "transforms: true needs a dcm field in its input", field="dcm", param="transforms"
+            )
+
+    def write(self, batch: Batch, input_id: str) -> None:
+        super().write(batch, input_id)
+        if self.params.transforms:
+            assert self.plan is not None
+            log, stamp, rows = tf.tf_for_batch(batch, self.plan.log_field, self.params.frame_id)
+            self._w.write_batch(tf.TF_TOPIC, log, stamp, rows)
 
 
 @hookimpl

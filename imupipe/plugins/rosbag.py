@@ -14,7 +14,9 @@ from typing import Literal
 from pydantic import Field as ParamField
 from ruamel.yaml import YAML
 
+from imupipe.errors import SchemaMismatch
 from imupipe.formats import log_streams as ls
+from imupipe.formats import transforms as tf
 from imupipe.formats.rosbag_io import BagWriter, bag_topics, iter_messages
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
@@ -173,6 +175,11 @@ class RosbagSinkParams(ls.LogSinkParams):
         description="ROS 1: none, lz4 or bz2 chunks; ROS 2: none or zstd; default: none "
         "(zstd chunks for ROS 2 mcap storage)",
     )
+    transforms: bool = ParamField(
+        False,
+        description="ROS 2: also write the orientation (dcm) as tf2_msgs/msg/TFMessage on /tf "
+        "(world -> frame_id, ENU world), which Foxglove's 3D panel shows as a turning frame",
+    )
 
 
 class RosbagSink(LogSink):
@@ -204,6 +211,8 @@ class RosbagSink(LogSink):
                 )
         elif self.path.exists() and self.kind == "ros2":
             raise ParamError("path", f"{self.path} is a file; a ROS 2 bag is a folder")
+        if params.transforms and self.kind == "ros1":
+            raise ParamError("transforms", "/tf is written to ROS 2 bags (format: ros2) only")
 
     def output_paths(self) -> list[Path]:
         if self.path.is_dir():
@@ -223,7 +232,25 @@ class RosbagSink(LogSink):
             w.add_topic(topic)
         w.set_custom_data(ls.META_SCHEMA, plan.schema_json())
         w.set_custom_data(ls.META_TOPICS, plan.topics_json())
+        if self.params.transforms:
+            w.add_topic(tf.TF_TOPIC, tf.TF_TYPE)
         return w
+
+    # transforms: true (docs/viewing.md)
+    def accept(self, schemas) -> None:
+        super().accept(schemas)
+        assert self.plan is not None
+        if self.params.transforms and "dcm" not in self.plan.schema:
+            raise SchemaMismatch(
+                "transforms: true needs a dcm field in its input", field="dcm", param="transforms"
+            )
+
+    def write(self, batch: Batch, input_id: str) -> None:
+        super().write(batch, input_id)
+        if self.params.transforms:
+            assert self.plan is not None
+            log, _stamp, rows = tf.tf_for_batch(batch, self.plan.log_field, self.params.frame_id)
+            self._w.write_batch(tf.TF_TOPIC, log, rows)
 
 
 @hookimpl
