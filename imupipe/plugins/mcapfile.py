@@ -14,13 +14,13 @@ from typing import Any, Literal
 from pydantic import Field as ParamField
 
 from imupipe.algorithm.dcm import auto_backend
+from imupipe.errors import SchemaMismatch
 from imupipe.formats import log_streams as ls
 from imupipe.formats import transforms as tf
 from imupipe.formats.mcap_read import Channel, McapError, McapScan, MessageBlock
 from imupipe.formats.mcap_write import McapLogWriter
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
-from imupipe.errors import SchemaMismatch
 from imupipe.pipeline.build import ParamError
 from imupipe.plugins._logplugins import LogSink, LogSource
 
