@@ -80,6 +80,7 @@ def build_graph(spec: GraphSpec, registry: Registry | None = None) -> BuiltGraph
             graph_file=Path(spec.file),
             base_dir=spec.base_dir,
             inputs=tuple(n.input_ids),
+            graph_description=spec.description,
         )
         try:
             nodes[node_id] = cls(params[node_id], ctx)

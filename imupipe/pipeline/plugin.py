@@ -40,6 +40,8 @@ class NodeContext:
     graph_file: Path | None = None
     base_dir: Path = field(default_factory=Path.cwd)
     inputs: tuple[str, ...] = ()
+    #: the graph's ``description:`` (a live view shows it as metadata)
+    graph_description: str = ""
 
     @property
     def log(self) -> logging.Logger:
