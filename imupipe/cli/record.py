@@ -226,8 +226,13 @@ def graph_text(
     source: dict[str, Any],
     console: str | None = None,
     every: int = 1,
+    foxglove: int | None = None,
+    chain: bool = False,
 ) -> str:
-    """The record graph as YAML text (JSON, which is YAML), for the normal build path."""
+    """The record graph as YAML text (JSON, which is YAML), for the normal build path.
+
+    ``foxglove``: add a ``foxglove`` sink on this port, fed by the source and (``chain``,
+    for the raw dialect) the end of the thesis algorithm."""
     stages: dict[str, dict[str, Any]] = {}
     sinks: dict[str, dict[str, Any]] = {
         "out": {"plugin": fmt, "inputs": ["serial"], "path": str(out)},
@@ -239,12 +244,16 @@ def graph_text(
     }
     if console == "direct":  # the board printed its own header; its status is in the stats
         sinks["console"] = {"plugin": "console", "inputs": ["serial"], "header": False}
-    elif console == "thesis":
-        up = "serial"
+    up = "serial"
+    if console == "thesis" or chain:
         for node_id, params in THESIS_CHAIN:
             stages[node_id] = {**params, "inputs": [up]}
             up = node_id
+    if console == "thesis":
         sinks["console"] = {"plugin": "console", "inputs": [up]}
+    if foxglove is not None:
+        inputs = ["serial"] if up == "serial" else ["serial", up]
+        sinks["foxglove"] = {"plugin": "foxglove", "inputs": inputs, "port": foxglove}
     if "console" in sinks and every > 1:
         sinks["console"]["every"] = every
     graph: dict[str, Any] = {
@@ -297,6 +306,17 @@ def record(
         ),
     ] = False,
     every: Annotated[int, typer.Option(min=1, help="with --console: print every Nth block")] = 1,
+    foxglove: Annotated[
+        bool,
+        typer.Option(
+            "--foxglove",
+            help="also serve the live data to Foxglove (ws://localhost:8765; raw: through "
+            "the thesis algorithm too); needs imupipe[foxglove]",
+        ),
+    ] = False,
+    foxglove_port: Annotated[
+        int, typer.Option(min=0, max=65535, help="with --foxglove: the WebSocket port")
+    ] = 8765,
     fmt: Annotated[
         str | None,
         typer.Option("--format", "-f", help="csv or mcap (default: from the extension of OUT)"),
@@ -335,7 +355,9 @@ def record(
             if value is not None:
                 source[key] = value
         plan = console_plan(registry, dialect) if console else None
-        text = graph_text(port, out, kind, source, plan, every)
+        fox = foxglove_port if foxglove else None
+        chain = foxglove and console_plan(registry, dialect) == "thesis"
+        text = graph_text(port, out, kind, source, plan, every, fox, chain)
         spec, problems = parse_graph(text, "<imupipe record>", Path.cwd())
         if problems:  # pragma: no cover - the text is generated
             raise GraphError(problems)
@@ -366,6 +388,9 @@ def _run(built: BuiltGraph, port: str, out: Path, quiet: bool) -> None:
             h.removeFilter(filt)
         if not quiet:
             _summary(src, status, out, time.monotonic() - t0)
+            if "foxglove" in built.nodes:  # --foxglove
+                st = built.nodes["foxglove"].stats()
+                err("  foxglove: " + ", ".join(f"{k}={v}" for k, v in st.items()))
 
 
 def _summary(src, status: RecordStatus, out: Path, seconds: float) -> None:

@@ -263,7 +263,9 @@ class Foxglove(Sink):
         except RuntimeError as exc:
             raise OSError(f"cannot serve on {p.host}:{p.port}: {exc}") from None
         self.port = self.server.port
-        self.ctx.log.info("Foxglove: open ws://%s:%d in Foxglove", p.host, self.port)
+        self.ctx.log.info(
+            "Foxglove: serving %s (in Foxglove: Open connection -> Foxglove WebSocket)", self.url
+        )
         self._thread = threading.Thread(target=self._publish_loop, name="foxglove", daemon=True)
         self._thread.start()
 

@@ -14,19 +14,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import websockets
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-pytest.importorskip("foxglove", reason="the foxglove extra is not installed")
-websockets = pytest.importorskip("websockets")
-
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory  # noqa: E402
-
-from imupipe.cli.emulate import records_for  # noqa: E402
-from imupipe.errors import GraphError  # noqa: E402
-from imupipe.pipeline.executor import run_graph  # noqa: E402
-from imupipe.serial import PtyEmulator  # noqa: E402
-from imupipe.testing import build_yaml  # noqa: E402
-from tests.conftest import DATA  # noqa: E402
-from tests.formats.test_transforms import (  # noqa: E402
+from imupipe.cli.emulate import records_for
+from imupipe.errors import GraphError
+from imupipe.pipeline.executor import run_graph
+from imupipe.serial import PtyEmulator
+from imupipe.testing import build_yaml
+from tests.conftest import DATA
+from tests.formats.test_transforms import (
     assert_same_rotation,
     csv_dcm,
     expected_xyzw,
@@ -144,6 +141,18 @@ async def read_all(url: str) -> tuple[dict, dict[str, dict], dict[int, list[byte
     return info, channels, got
 
 
+async def connect_and_read_all(url: str):
+    """read_all, once the server accepts connections (it starts with the command)."""
+    t_end = time.monotonic() + TIMEOUT
+    while True:
+        try:
+            return await read_all(url)
+        except OSError:
+            if time.monotonic() > t_end:
+                raise
+            await asyncio.sleep(0.05)
+
+
 async def never_read(url: str, subscribed: asyncio.Event) -> None:
     """A client that subscribes to everything and then stops reading: a tiny receive
     buffer and a one-message queue, so the server's outbox for it overflows."""
@@ -253,3 +262,35 @@ def test_bad_port_is_refused_at_build_time(tmp_path):
     )
     with pytest.raises(GraphError, match="port"):
         build_yaml(text, tmp_path)
+
+
+def test_record_foxglove_serves_the_board(tmp_path, monkeypatch):
+    """``imupipe record PORT OUT --foxglove`` on the emulator: the foxglove sink is fed by
+    the serial source and the thesis chain; a client sees /tf while it records."""
+    from typer.testing import CliRunner
+
+    from imupipe.cli.app import app
+
+    monkeypatch.chdir(tmp_path)
+    with socket.socket() as s:  # a free port for the server
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rec, _ = records_for(RAW_CSV, "raw")
+    n = len(rec["t_ns"])
+    with PtyEmulator(rec, "raw", speed=10.0) as emu:
+        emu.start()
+        args = ["record", emu.path, "rec.mcap", "--foxglove", "--foxglove-port", str(port)]
+        result: dict = {}
+
+        def go():
+            result["r"] = CliRunner().invoke(app, [*args, "--count", str(n)])
+
+        th = threading.Thread(target=go, daemon=True)
+        th.start()
+        _info, channels, got = asyncio.run(connect_and_read_all(f"ws://127.0.0.1:{port}"))
+        th.join(TIMEOUT)
+    r = result["r"]
+    assert r.exit_code == 0, r.stderr
+    assert "/tf" in channels and got[channels["/tf"]["id"]]
+    assert "foxglove: url=ws://localhost:" in r.stderr
+    assert (tmp_path / "rec.mcap").is_file()
