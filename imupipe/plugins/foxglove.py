@@ -52,7 +52,7 @@ from imupipe.pipeline.schema import Schema
 #: where the SDK says that it dropped messages for a client that does not read
 SDK_DROP_LOGGER = "foxglove.websocket.connected_client.send_lossy"
 #: how long close() waits for the server to say goodbye to every client
-STOP_WAIT_S = 1.0
+STOP_WAIT_S = 0.25
 
 _VEC = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
 _QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
@@ -145,6 +145,13 @@ class _Route:
     counted: bool = False  # its samples are the frames counted (the input with /tf, else the first)
 
 
+class _Published(logging.LoggerAdapter):
+    """The file sinks' planner speaks of fields "not written"; here they are not published."""
+
+    def process(self, msg, kwargs):
+        return "Foxglove: " + str(msg).replace("not written", "not published"), kwargs
+
+
 class _SlowClients(logging.Handler):
     """Counts the SDK's reports of a client whose outbox overflowed."""
 
@@ -199,8 +206,9 @@ class Foxglove(Sink):
         self.schemas = dict(schemas)
         owner: dict[str, str] = {}
         tf_from: str | None = None
+        log = _Published(self.ctx.log, {})
         for input_id, schema in schemas.items():
-            plan = ls.plan_write(schema, None, self.ctx.log)
+            plan = ls.plan_write(schema, None, log)
             topics = {}
             for topic, fields in plan.topics.items():
                 if topic not in owner:
