@@ -52,6 +52,7 @@ nav:
       - Algorithm: algorithm.md
       - Serial and the board: serial.md
       - Log formats: formats.md
+      - Viewing in Foxglove: viewing.md
       - Accuracy: accuracy.md
       - Scaling: scaling.md
   - Plugins:
