@@ -5,8 +5,9 @@ Convention (the same as the orientation of ``/imu/data``, see :mod:`ros_codec`):
 transform from the parent (world, ENU as REP-103 wants) to the child frame (the board,
 ``frame_id``) has zero translation and the rotation ``q`` that turns body vectors into
 the world: ``R(q) = P^T DCM^T`` with the imupipe DCM (``v_body = DCM v_NWU``). The
-quaternion maths lives in :func:`ros_codec.dcm_nwu_to_quat_enu`; this module only lays
-the numbers out as messages.
+quaternion maths lives in :func:`ros_codec.dcm_nwu_to_quat_enu` (the one home of the ROS
+orientation convention); this module only lays the numbers out as messages. The live
+``foxglove.FrameTransform`` is built by the ``foxglove`` sink from :func:`quaternions`.
 
 A TFMessage with one transform and fixed frame names has a fixed size, so a batch is one
 numpy structured array whose rows are the CDR messages (byte-identical to rosbags'
@@ -26,7 +27,6 @@ __all__ = [
     "PARENT_FRAME",
     "TF_TOPIC",
     "TF_TYPE",
-    "frame_transform",
     "quaternions",
     "tf_dtype",
     "tf_for_batch",
@@ -120,16 +120,3 @@ def tf_for_batch(
         hm = batch.mask(log_field)
         log = host if hm is None else np.where(hm, host, t)
     return log[ok], t[ok], rows
-
-
-def frame_transform(t_ns: int, q: Any, *, parent: str = PARENT_FRAME, child: str) -> dict:
-    """One ``foxglove.FrameTransform`` as a JSON-ready dict (schema field names)."""
-    sec, nsec = divmod(int(t_ns), 1_000_000_000)
-    x, y, z, w = (float(v) for v in q)
-    return {
-        "timestamp": {"sec": sec, "nsec": nsec},
-        "parent_frame_id": parent,
-        "child_frame_id": child,
-        "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
-        "rotation": {"x": x, "y": y, "z": z, "w": w},
-    }
