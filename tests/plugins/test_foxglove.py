@@ -131,11 +131,14 @@ async def read_all(url: str) -> tuple[dict, dict[str, dict], dict[int, list[byte
     got: dict[int, list[bytes]] = {}
     async with websockets.connect(url, subprotocols=[SUBPROTOCOL], max_size=None) as ws:
         info, channels = await handshake(ws)
+        await ws.send(json.dumps({"op": "getParameters", "parameterNames": [], "id": "p"}))
         try:
             async for m in ws:
                 if isinstance(m, bytes) and m[0] == 1:  # Message Data
                     sub = int.from_bytes(m[1:5], "little")
                     got.setdefault(sub, []).append(m[13:])
+                elif isinstance(m, str) and json.loads(m)["op"] == "parameterValues":
+                    info["parameters"] = json.loads(m)["parameters"]
         except websockets.ConnectionClosed:
             pass
     return info, channels, got
@@ -185,6 +188,9 @@ def test_live_transforms_equal_the_csv_dcm_and_a_stalled_client_does_not_stall(t
 
     # advertised channels and their schemas
     assert info["name"] == "imupipe"
+    params = {p["name"]: p["value"] for p in info["parameters"]}
+    assert params["imupipe.description"] == "live thesis DCM from the emulator"
+    assert json.loads(params["imupipe.schema.angles"])[-1] == ["angles2", "deg"]
     for topic, (schema_name, encoding, schema_encoding) in EXPECTED_CHANNELS.items():
         c = channels[topic]
         assert (c["schemaName"], c["encoding"], c["schemaEncoding"]) == (
