@@ -66,6 +66,7 @@ nav:
       - Serial and the board: serial.md
       - Calibrating your board: calibration.md
       - Log formats: formats.md
+      - Viewing in Foxglove: viewing.md
       - Accuracy: accuracy.md
       - Scaling: scaling.md
   - Plugins:

@@ -44,6 +44,8 @@ class NodeContext:
     #: the sources' announced length in samples (None: unknown), set by the executor
     #: before the run starts; e.g. for ``imupipe._jit.auto_backend(expected=...)``
     expected_samples: int | None = None
+    #: the graph's ``description:`` (a live view shows it as metadata)
+    graph_description: str = ""
 
     @property
     def log(self) -> logging.Logger:
