@@ -26,16 +26,20 @@ def run(
         list[str] | None,
         typer.Option(
             "--each",
-            help="run the graph once per file matching this glob (quote it; ** recurses; "
-            "repeatable): its file source reads the file, every sink writes "
+            help="run the graph once per file matching this glob, a path or an fsspec URL "
+            "such as s3://bucket/logs/*.mcap (quote it; ** recurses; repeatable): its file "
+            "source reads the file, every sink writes "
             "OUT_DIR/<file stem><suffixes of the sink's path>",
             show_default=False,
         ),
     ] = None,
     out_dir: Annotated[
-        Path | None,
+        str | None,
         typer.Option(
-            "--out-dir", help="with --each: the folder for every output", show_default=False
+            "--out-dir",
+            help="with --each: the folder (a path or an fsspec URL) for every output and "
+            "the manifest imupipe-manifest.jsonl",
+            show_default=False,
         ),
     ] = None,
     jobs: Annotated[
@@ -44,10 +48,37 @@ def run(
             "--jobs",
             "-j",
             min=1,
-            help="with --each: inputs run in parallel (default: all cores)",
+            help="with --each: inputs run in parallel (default: all cores; with "
+            "--executor dask: the LocalCluster's worker processes)",
             show_default=False,
         ),
     ] = None,
+    executor: Annotated[
+        str,
+        typer.Option(
+            "--executor",
+            help="with --each: who runs the inputs: pool (local processes), dask (a Dask "
+            "LocalCluster) or dask://HOST:PORT (a running Dask scheduler); dask needs "
+            "imupipe[dask]",
+        ),
+    ] = "pool",
+    skip_existing: Annotated[
+        bool,
+        typer.Option(
+            "--skip-existing",
+            help="with --each: skip inputs the manifest records as done with the same "
+            "input (size, etag or mtime) and graph, whose outputs are all there",
+        ),
+    ] = False,
+    retry: Annotated[
+        int,
+        typer.Option(
+            "--retry",
+            min=0,
+            help="with --each: run an input again up to N times after a transient I/O "
+            "error (never after a data error)",
+        ),
+    ] = 0,
 ) -> None:
     """Run a graph, or with --each once per input file, in parallel.
 
@@ -55,8 +86,14 @@ def run(
 
     Example: imupipe run examples/thesis_to_csv.yaml --each 'logs/*.csv' --out-dir out/
     """
-    if each or out_dir is not None or jobs is not None:
-        guarded(lambda: _run_each(graph, set_, each, out_dir, jobs, batch_size, quiet))
+    fleet = (executor != "pool", skip_existing, retry != 0)
+    if each or out_dir is not None or jobs is not None or any(fleet):
+        guarded(
+            lambda: _run_each(
+                graph, set_, each, out_dir, jobs, batch_size, quiet,
+                executor=executor, skip_existing=skip_existing, retries=retry,
+            )
+        )  # fmt: skip
         return
 
     def go() -> None:
@@ -87,35 +124,29 @@ def _run_each(
     graph: Path,
     overrides: list[str] | None,
     patterns: list[str] | None,
-    out_dir: Path | None,
+    out_dir: str | None,
     jobs: int | None,
     batch_size: int,
     quiet: bool,
+    *,
+    executor: str = "pool",
+    skip_existing: bool = False,
+    retries: int = 0,
 ) -> None:
-    import os
-    import time
-
     from imupipe.errors import ConfigError
-    from imupipe.pipeline.batchrun import plan_jobs, run_jobs, summarise
+    from imupipe.fleet.fleetrun import run_fleet
 
     if not patterns:
-        raise ConfigError("--out-dir and --jobs go with --each PATTERN")
+        raise ConfigError(
+            "--out-dir, --jobs, --executor, --skip-existing and --retry go with --each PATTERN"
+        )
     if out_dir is None:
         raise ConfigError("--each needs --out-dir, the folder the outputs go to")
-    planned = plan_jobs(graph, patterns, out_dir, overrides or [], batch_size=batch_size)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    n_jobs = min(jobs or os.cpu_count() or 1, len(planned))
-
-    def report(r: dict) -> None:
-        if not r["ok"]:
-            err(f"imupipe: FAILED {r['input']}: {r['error']}")
-        elif not quiet:
-            outs = ", ".join(r["outputs"])
-            took = f"{r['samples']:,} samples in {r['seconds']:.2f} s"
-            err(f"imupipe: ok {r['input']}: {took} -> {outs}")
-
-    start = time.perf_counter()
-    results = run_jobs(planned, n_jobs, on_result=report)
-    err(summarise(results, time.perf_counter() - start, n_jobs))
-    if not all(r["ok"] for r in results):
+    outcome = run_fleet(
+        graph, patterns, out_dir, overrides or [], batch_size=batch_size,
+        executor=executor, n_jobs=jobs, retries=retries, skip_existing=skip_existing,
+        echo=err, quiet=quiet,
+    )  # fmt: skip
+    err(outcome.summary)
+    if not outcome.ok:
         raise typer.Exit(1)

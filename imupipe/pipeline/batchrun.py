@@ -14,6 +14,9 @@ Binding rule (:func:`plan_jobs`), for each input file ``IN``:
   (or ``--set``) gives it: ``path: out/orientation.csv`` → ``OUT_DIR/flight-7.csv``,
   ``path: out/x.attitude.mcap`` → ``OUT_DIR/flight-7.attitude.mcap``.
 
+Inputs and the output folder may be URLs (``s3://``, ``gs://``, ``memory://``, ...):
+see :mod:`imupipe.fleet`, which also runs the jobs on a process pool or a Dask cluster.
+
 Each input's failure is one line and does not stop the others; a failed input leaves no
 output (a partial file named like a good one would pass for it).
 
@@ -25,39 +28,29 @@ the same output, a pattern that matches nothing.
 from __future__ import annotations
 
 import copy
-import glob
 import os
+import tempfile
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from imupipe.errors import ConfigError, GraphError, ImupipeError
 
-__all__ = ["EachError", "plan_jobs", "run_job", "run_jobs", "summarise"]
+__all__ = ["EachError", "failed_result", "plan_jobs", "run_job", "run_jobs", "summarise"]
 
 
 class EachError(ConfigError):
     """A graph or a set of inputs that ``--each`` cannot bind (exit code 2)."""
 
 
-def expand_inputs(patterns: Iterable[str]) -> list[Path]:
-    """The files matching the glob patterns (``**`` recurses), sorted, without repeats."""
-    found: list[Path] = []
-    seen: set[Path] = set()
-    for pattern in patterns:
-        matches = sorted(glob.glob(os.path.expanduser(pattern), recursive=True))
-        if not matches:
-            raise EachError(f"--each {pattern!r} matches no file")
-        for m in matches:
-            p = Path(m).resolve()
-            if p not in seen:
-                seen.add(p)
-                found.append(p)
-    return found
+def expand_inputs(patterns: Iterable[str]) -> list[str]:
+    """The files matching the glob patterns (``**`` recurses; paths or fsspec URLs),
+    sorted, without repeats: resolved local paths, or URLs."""
+    from imupipe.fleet.locations import expand
+
+    return [f.url for f in expand(list(patterns))]
 
 
 def _suffixes(name: str) -> str:
@@ -75,8 +68,10 @@ def plan_jobs(
     overrides: Sequence[str] = (),
     *,
     batch_size: int | None = None,
+    inputs: Sequence[str] | None = None,
 ) -> list[dict[str, Any]]:
-    """One job (keyword arguments of :func:`run_job`) per input matched by ``patterns``.
+    """One job (keyword arguments of :func:`run_job`) per input matched by ``patterns``
+    (or per input of ``inputs``, already expanded by :func:`expand_inputs`).
 
     Raises :class:`EachError` (or :class:`GraphError` for the graph itself) if the
     graph cannot be bound as described in the module docstring."""
@@ -117,15 +112,19 @@ def plan_jobs(
             )
         by_suffix[suffix] = sink_id
 
-    out = Path(out_dir).resolve()
-    inputs = expand_inputs(patterns)
-    _check_graph(spec, source.id, inputs[0].suffix, out)
-    writers: dict[Path, Path] = {}
+    from imupipe.fleet import locations
+
+    out = locations.normalise_dir(str(out_dir))
+    inputs = list(inputs) if inputs is not None else expand_inputs(patterns)
+    probe_dir = Path(tempfile.gettempdir()) if locations.is_remote(out) else Path(out)
+    _check_graph(spec, source.id, PurePosixPath(locations.name_of(inputs[0])).suffix, probe_dir)
+    writers: dict[str, str] = {}
     jobs = []
     for inp in inputs:
-        paths = {f"sources.{source.id}.path": str(inp)}
+        paths = {f"sources.{source.id}.path": inp}
+        stem = PurePosixPath(locations.name_of(inp)).stem
         for sink_id, suffix in sinks:
-            target = out / f"{inp.stem}{suffix}"
+            target = locations.join(out, f"{stem}{suffix}")
             if target in writers:
                 raise EachError(
                     f"inputs {writers[target]} and {inp} would both write {target} "
@@ -134,10 +133,10 @@ def plan_jobs(
             if target == inp:
                 raise EachError(f"{inp} would be overwritten by sink '{sink_id}'")
             writers[target] = inp
-            paths[f"sinks.{sink_id}.path"] = str(target)
+            paths[f"sinks.{sink_id}.path"] = target
         job: dict[str, Any] = {
             "graph": str(Path(graph).resolve()),
-            "input": str(inp),
+            "input": inp,
             "paths": paths,
             "overrides": list(overrides),
         }
@@ -187,11 +186,13 @@ def run_job(
     batch_size: int | None = None,
 ) -> dict[str, Any]:
     """Run ``graph`` once with its file source reading ``input`` and its sinks writing
-    ``paths`` (``{"SECTION.NODE.path": file}``, from :func:`plan_jobs`), after the
-    ``--set`` ``overrides``. Never raises for a problem of the input: returns
-    ``{"input", "ok", "samples", "seconds", "outputs", "error", "stats"}``, plain values
-    only (picklable, JSON-able), ``error`` being one line. The outputs of a failed run
-    are removed."""
+    ``paths`` (``{"SECTION.NODE.path": file}``, local files: :func:`imupipe.fleet.task.run_task`
+    stages URLs), after the ``--set`` ``overrides``. Never raises for a problem of the
+    input: returns ``{"input", "ok", "samples", "seconds", "outputs", "error", "stats",
+    "transient"}``, plain values only (picklable, JSON-able), ``error`` being one line and
+    ``transient`` saying whether it was an I/O error worth retrying (never a data
+    error). The outputs of a failed run are removed."""
+    from imupipe.fleet.task import is_transient
     from imupipe.pipeline.build import build_graph
     from imupipe.pipeline.executor import DEFAULT_BATCH_SIZE, run_graph
     from imupipe.pipeline.graph import load_graph
@@ -206,6 +207,7 @@ def run_job(
         "outputs": outputs,
         "error": None,
         "stats": {},
+        "transient": False,
     }
     try:
         spec = load_graph(graph, list(overrides))
@@ -217,6 +219,7 @@ def run_job(
         result["error"] = "; ".join(d.message for d in exc.diagnostics)
     except ImupipeError as exc:
         result["error"] = str(exc)
+        result["transient"] = is_transient(exc)
     except KeyboardInterrupt:
         result["error"] = "interrupted"
     except Exception as exc:  # a bug or an unexpected library error: still one line
@@ -224,6 +227,7 @@ def run_job(
         result["error"] = (
             f"{type(exc).__name__}: {exc} ({Path(where.filename).name}:{where.lineno})"
         )
+        result["transient"] = is_transient(exc)
     if not result["ok"]:
         # A single run flushes what it got before an error; in a batch, a partial file
         # named like a good output would pass for one: a failed input leaves none.
@@ -243,10 +247,6 @@ def _plain(value):
     return str(value)
 
 
-def _run_kw(job: dict[str, Any]) -> dict[str, Any]:
-    return run_job(**job)
-
-
 def run_jobs(
     jobs: Sequence[dict[str, Any]],
     n_jobs: int | None = None,
@@ -255,56 +255,16 @@ def run_jobs(
     """Run every job, ``n_jobs`` at a time in worker processes (default: one per
     core; 1: in this process, one after the other). ``on_result`` gets each result as
     it completes; the list returned is in the order of ``jobs``. A failed input never
-    stops the others; a worker process that dies fails only its own input."""
-    n_jobs = max(1, n_jobs or os.cpu_count() or 1)
-    results: list[dict[str, Any] | None] = [None] * len(jobs)
+    stops the others; a worker process that dies fails only its own input. (The
+    process pool of :mod:`imupipe.fleet.executors`, without retries.)"""
+    from imupipe.fleet.executors import PoolExecutor
 
-    def done(i: int, r: dict[str, Any]) -> None:
-        results[i] = r
-        if on_result is not None:
-            on_result(r)
-
-    if n_jobs == 1 or len(jobs) <= 1:
-        for i, job in enumerate(jobs):
-            done(i, run_job(**job))
-        return results  # type: ignore[return-value]
-
-    import multiprocessing
-
-    # spawn: workers import imupipe afresh (no forked locks or threads); each worker
-    # runs many inputs, so numba starts once per worker, not once per input.
-    ctx = multiprocessing.get_context("spawn")
-    pending = list(enumerate(jobs))
-    with ProcessPoolExecutor(max_workers=min(n_jobs, len(jobs)), mp_context=ctx) as pool:
-        futures: dict[Future, int] = {}
-        try:
-            while pending or futures:
-                while pending and len(futures) < 2 * n_jobs:
-                    i, job = pending.pop(0)
-                    futures[pool.submit(_run_kw, job)] = i
-                finished, _ = wait(futures, return_when=FIRST_COMPLETED)
-                for f in finished:
-                    i = futures.pop(f)
-                    try:
-                        r = f.result()
-                    except BrokenProcessPool:
-                        r = _failed(jobs[i], "the worker process died (out of memory? a crash?)")
-                    except Exception as exc:
-                        r = _failed(jobs[i], f"{type(exc).__name__}: {exc}")
-                    done(i, r)
-        except BrokenProcessPool:
-            pass
-        except KeyboardInterrupt:
-            pool.shutdown(wait=True, cancel_futures=True)
-            raise
-    # after a broken pool: whatever did not run
-    for i, job in enumerate(jobs):
-        if results[i] is None:
-            done(i, _failed(job, "not run: the process pool broke"))
-    return results  # type: ignore[return-value]
+    with PoolExecutor(n_jobs) as pool:
+        return pool.run(jobs, on_result or (lambda r: None))
 
 
-def _failed(job: dict[str, Any], error: str) -> dict[str, Any]:
+def failed_result(job: dict[str, Any], error: str) -> dict[str, Any]:
+    """The result of a job that did not run to its end, for ``error`` (one line)."""
     return {
         "input": job["input"],
         "ok": False,
@@ -313,16 +273,28 @@ def _failed(job: dict[str, Any], error: str) -> dict[str, Any]:
         "outputs": [v for k, v in job["paths"].items() if k.startswith("sinks.")],
         "error": error,
         "stats": {},
+        "transient": False,
     }
 
 
-def summarise(results: Sequence[dict[str, Any]], seconds: float, n_jobs: int) -> str:
+def summarise(
+    results: Sequence[dict[str, Any]],
+    seconds: float,
+    n_jobs: int,
+    *,
+    skipped: int = 0,
+    where: str = "",
+) -> str:
+    """The last line of a ``--each`` run (``skipped``: inputs ``--skip-existing`` found
+    done; ``where``: e.g. " on dask tcp://...:8786")."""
     ok = sum(1 for r in results if r["ok"])
     failed = len(results) - ok
     samples = sum(r["samples"] for r in results)
     rate = samples / seconds if seconds > 0 else 0.0
+    n = len(results) + skipped
+    skip = f", {skipped} skipped (done before)" if skipped else ""
     return (
-        f"imupipe: {len(results)} input{'s' if len(results) != 1 else ''}: {ok} ok, "
-        f"{failed} failed; {samples:,} samples in {seconds:.2f} s ({rate:,.0f}/s) "
-        f"with {n_jobs} job{'s' if n_jobs != 1 else ''}"
+        f"imupipe: {n} input{'s' if n != 1 else ''}: {ok} ok, "
+        f"{failed} failed{skip}; {samples:,} samples in {seconds:.2f} s ({rate:,.0f}/s) "
+        f"with {n_jobs} job{'s' if n_jobs != 1 else ''}{where}"
     )
