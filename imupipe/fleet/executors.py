@@ -239,16 +239,24 @@ class DaskExecutor(_Base):
             self.cluster.close()
 
 
-def make_executor(spec: str, n_jobs: int | None) -> Executor:
-    """``pool`` (default), ``dask`` (a new LocalCluster of ``n_jobs`` workers) or
-    ``dask://HOST:PORT`` (an existing scheduler; ``tcp://``/``tls://`` also work)."""
-    if spec == "pool":
-        return PoolExecutor(n_jobs)
-    if spec == "dask":
-        return DaskExecutor(None, n_jobs)
+def parse_executor(spec: str) -> str | None:
+    """Check ``--executor``: ``pool``, ``dask`` or a scheduler address (``dask://HOST:PORT``,
+    ``tcp://``, ``tls://``); returns the scheduler's address (None for ``pool`` and ``dask``).
+    Raises ``ConfigError`` (exit 2) for anything else."""
+    if spec in ("pool", "dask"):
+        return None
     for prefix, proto in (("dask://", "tcp://"), ("tcp://", "tcp://"), ("tls://", "tls://")):
-        if spec.startswith(prefix):
-            return DaskExecutor(proto + spec[len(prefix) :], n_jobs)
+        if spec.startswith(prefix) and len(spec) > len(prefix):
+            return proto + spec[len(prefix) :]
     raise ConfigError(
         f"--executor {spec!r}: use 'pool' (the default), 'dask' or 'dask://HOST:PORT'"
     )
+
+
+def make_executor(spec: str, n_jobs: int | None) -> Executor:
+    """``pool`` (default), ``dask`` (a new LocalCluster of ``n_jobs`` workers) or
+    ``dask://HOST:PORT`` (an existing scheduler; ``tcp://``/``tls://`` also work)."""
+    address = parse_executor(spec)
+    if spec == "pool":
+        return PoolExecutor(n_jobs)
+    return DaskExecutor(address, n_jobs)

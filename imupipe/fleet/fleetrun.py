@@ -66,9 +66,10 @@ def run_fleet(
 ) -> Outcome:
     """Run ``graph`` once per input; raises ``ConfigError`` (exit 2) before anything runs
     for a binding problem, ``KeyboardInterrupt`` after saving the manifest."""
-    from imupipe.fleet.executors import make_executor
+    from imupipe.fleet.executors import make_executor, parse_executor
     from imupipe.pipeline.batchrun import plan_jobs, summarise
 
+    parse_executor(executor)
     found = locations.expand(list(patterns))
     planned = plan_jobs(
         graph, patterns, out_dir, list(overrides), batch_size=batch_size,
