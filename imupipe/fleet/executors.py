@@ -154,6 +154,7 @@ class DaskExecutor(_Base):
     def __init__(self, address: str | None = None, n_jobs: int | None = None) -> None:
         try:
             import logging
+            import warnings
 
             from distributed import Client, LocalCluster
         except ImportError:
@@ -161,13 +162,15 @@ class DaskExecutor(_Base):
         self.cluster = None
         if address is None:
             n = max(1, n_jobs or os.cpu_count() or 1)
-            self.cluster = LocalCluster(
-                n_workers=n,
-                threads_per_worker=1,
-                processes=True,
-                resources={RESOURCE: 1},
-                silence_logs=logging.ERROR,
-            )
+            with warnings.catch_warnings():  # "port 8787 is in use": we print the link
+                warnings.filterwarnings("ignore", "Port .* is already in use", UserWarning)
+                self.cluster = LocalCluster(
+                    n_workers=n,
+                    threads_per_worker=1,
+                    processes=True,
+                    resources={RESOURCE: 1},
+                    silence_logs=logging.ERROR,
+                )
             self.client = Client(self.cluster)
         else:
             try:
@@ -243,11 +246,22 @@ def parse_executor(spec: str) -> str | None:
     """Check ``--executor``: ``pool``, ``dask`` or a scheduler address (``dask://HOST:PORT``,
     ``tcp://``, ``tls://``); returns the scheduler's address (None for ``pool`` and ``dask``).
     Raises ``ConfigError`` (exit 2) for anything else."""
-    if spec in ("pool", "dask"):
+    if spec == "pool":
         return None
-    for prefix, proto in (("dask://", "tcp://"), ("tcp://", "tcp://"), ("tls://", "tls://")):
-        if spec.startswith(prefix) and len(spec) > len(prefix):
-            return proto + spec[len(prefix) :]
+    address = None
+    if spec != "dask":
+        prefixes = (("dask://", "tcp://"), ("tcp://", "tcp://"), ("tls://", "tls://"))
+        address = next(
+            (proto + spec[len(p) :] for p, proto in prefixes
+             if spec.startswith(p) and len(spec) > len(p)),
+            None,
+        )  # fmt: skip
+    if spec == "dask" or address:
+        try:
+            import distributed  # noqa: F401  (checked before anything is planned)
+        except ImportError:
+            raise ConfigError(DASK_EXTRA) from None
+        return address
     raise ConfigError(
         f"--executor {spec!r}: use 'pool' (the default), 'dask' or 'dask://HOST:PORT'"
     )

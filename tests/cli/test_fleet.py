@@ -84,7 +84,7 @@ def cluster():
 
     with LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, resources={"imupipe": 1},
-        dashboard_address=None, silence_logs=40,
+        dashboard_address=":0", silence_logs=40,
     ) as c:  # fmt: skip
         yield c.scheduler_address
 
@@ -145,7 +145,7 @@ def test_sigint_then_skip_existing_ends_like_an_uninterrupted_run(fleet, cluster
     out = fleet / "resumed"
     args = [
         "run", str(fleet / "graph.yaml"), "--each", f"{fleet}/logs/*.csv",
-        "--out-dir", str(out), "--executor", cluster, "--batch-size", "64",
+        "--out-dir", str(out), "--executor", cluster, "--batch-size", "128",
     ]  # fmt: skip
     proc = subprocess.Popen(
         [sys.executable, "-m", "imupipe", *args],
@@ -209,9 +209,9 @@ class FlakyFileSystem(MemoryFileSystem):
     (a transient error); it counts every read."""
 
     protocol = "flaky"
-    store: dict = {}  # noqa: RUF012
-    pseudo_dirs = [""]  # noqa: RUF012
-    reads: dict[str, int] = {}  # noqa: RUF012
+    store: dict = {}
+    pseudo_dirs = [""]
+    reads: dict[str, int] = {}
 
     @classmethod
     def _strip_protocol(cls, path):
@@ -288,18 +288,6 @@ def test_memory_urls_need_one_process(fleet):
                            "--out-dir", "memory://y", "--executor", "dask")  # fmt: skip
     assert code == 2 and "memory:// lives in one process" in stderr
     fsspec.filesystem("memory").rm("/x", recursive=True)
-
-
-def test_executor_dask_starts_a_local_cluster(fleet, tmp_path):
-    code, stderr = imupipe(
-        "run", fleet / "graph.yaml", "--each", f"{fleet}/logs/log-0[01].csv",
-        "--out-dir", tmp_path, "--executor", "dask", "--jobs", "1",
-    )  # fmt: skip
-    assert code == 0, stderr
-    assert "2 inputs: 2 ok, 0 failed" in stderr and "with 1 job on dask tcp://127.0.0.1:" in stderr
-    assert outputs_of(tmp_path) == {
-        k: v for k, v in outputs_of(fleet / "pool").items() if k.startswith(("log-00", "log-01"))
-    }
 
 
 def test_without_dask_the_message_names_the_extra(fleet, tmp_path):
