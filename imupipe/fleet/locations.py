@@ -110,6 +110,7 @@ def expand(patterns: list[str] | tuple[str, ...]) -> list[Found]:
     for pattern in patterns:
         if is_remote(pattern):
             fs, path = filesystem(pattern)
+            fs.invalidate_cache()  # a long-lived process must see today's files and etags
             try:
                 listing = fs.glob(path, detail=True)
             except OSError as exc:

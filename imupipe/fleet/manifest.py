@@ -76,6 +76,7 @@ class Manifest:
     def _read(self) -> str:
         if self.remote:
             fs, path = locations.filesystem(self.url)
+            fs.invalidate_cache()
             if not fs.exists(path):
                 return ""
             with fs.open(path, "rb") as f:
