@@ -58,8 +58,8 @@ def run(
         typer.Option(
             "--executor",
             help="with --each: who runs the inputs: pool (local processes), dask (a Dask "
-            "LocalCluster) or dask://HOST:PORT (a running Dask scheduler); dask needs "
-            "imupipe[dask]",
+            "LocalCluster) or dask://HOST:PORT (a running Dask scheduler); dask needs the "
+            "dask extra",
         ),
     ] = "pool",
     skip_existing: Annotated[
