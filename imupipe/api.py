@@ -5,7 +5,14 @@ from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import ParamError
 from imupipe.pipeline.params import FilePath, Params
-from imupipe.pipeline.plugin import NodeContext, Sink, Source, Stage, require_fields
+from imupipe.pipeline.plugin import (
+    MultiInputStage,
+    NodeContext,
+    Sink,
+    Source,
+    Stage,
+    require_fields,
+)
 from imupipe.pipeline.schema import FLOAT, INT, Field, Schema
 
 __all__ = [
@@ -15,6 +22,7 @@ __all__ = [
     "DataError",
     "Field",
     "FilePath",
+    "MultiInputStage",
     "NodeContext",
     "ParamError",
     "Params",

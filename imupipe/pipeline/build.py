@@ -206,6 +206,7 @@ def _check_inputs(
             ok = False
             continue
         cls = classes.get(n.id)
+        ok = _check_input_count(spec, n, cls, problems) and ok
         limit = cls.max_inputs if cls is not None else None
         if limit is not None and len(n.inputs) > limit:
             problems.append(
@@ -234,6 +235,36 @@ def _check_inputs(
                 )
                 ok = False
     return ok
+
+
+def _check_input_count(
+    spec: GraphSpec, n: NodeSpec, cls: type[Plugin] | None, problems: list[Diagnostic]
+) -> bool:
+    """A stage's input count against its form: one-input Stage or MultiInputStage."""
+    if cls is None or not issubclass(cls, Stage):
+        return True
+    if not cls.takes_input_ids():
+        if cls.max_inputs != 1 and len(n.inputs) > 1:
+            problems.append(
+                spec.diag(
+                    n.inputs_pos,
+                    f"{_label(n)}: stage plugin '{cls.name}' is a one-input Stage "
+                    f"(process(batch)) but got {len(n.inputs)} inputs; a stage with several "
+                    "inputs subclasses imupipe.api.MultiInputStage",
+                )
+            )
+            return False
+        return True
+    least = getattr(cls, "min_inputs", 1)
+    if len(n.inputs) < least:
+        problems.append(
+            spec.diag(
+                n.inputs_pos,
+                f"{_label(n)}: takes at least {least} inputs, got {len(n.inputs)}",
+            )
+        )
+        return False
+    return True
 
 
 def _check_cycles(spec: GraphSpec, problems: list[Diagnostic]) -> set[str]:
@@ -321,7 +352,9 @@ def _negotiate(
         if len(ups) != len(n.inputs):
             continue  # an upstream failed; it has been reported there
         try:
-            if isinstance(node, Stage):
+            if isinstance(node, Stage) and node.takes_input_ids():
+                schemas[node_id] = node.negotiate({u: schemas[u] for u, _ in ups})
+            elif isinstance(node, Stage):
                 ((up, _),) = ups
                 schemas[node_id] = node.negotiate(schemas[up])
             elif isinstance(node, Sink):

@@ -52,6 +52,10 @@ class Executor:
         self.progress = progress
         self.discard_on_error = discard_on_error
         self._pending = {node_id: len(graph.spec.nodes[node_id].inputs) for node_id in graph.nodes}
+        #: stages that get the input id with each batch (MultiInputStage)
+        self._multi = {
+            i for i, n in graph.nodes.items() if isinstance(n, Stage) and n.takes_input_ids()
+        }
 
     def _expected_samples(self) -> int | None:
         """The sources' announced length (``total_hint``), if every one announces it."""
@@ -121,7 +125,10 @@ class Executor:
         for child_id in self.graph.children[from_id]:
             node = self.graph.nodes[child_id]
             if isinstance(node, Stage):
-                out = self._call(child_id, node.process, batch)
+                if child_id in self._multi:
+                    out = self._call(child_id, node.process, batch, from_id)
+                else:
+                    out = self._call(child_id, node.process, batch)
                 if out is not None and len(out):
                     self._push(child_id, out)
             elif isinstance(node, Sink):
@@ -130,9 +137,13 @@ class Executor:
     def _end(self, from_id: str) -> None:
         for child_id in self.graph.children[from_id]:
             self._pending[child_id] -= 1
+            node = self.graph.nodes[child_id]
+            if child_id in self._multi:  # one of several inputs ended
+                out = self._call(child_id, node.input_ended, from_id)
+                if out is not None and len(out):
+                    self._push(child_id, out)
             if self._pending[child_id] > 0:
                 continue
-            node = self.graph.nodes[child_id]
             if isinstance(node, Stage):
                 out = self._call(child_id, node.finish)
                 if out is not None and len(out):

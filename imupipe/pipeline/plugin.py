@@ -8,10 +8,12 @@ through the same hook (see :mod:`imupipe.hookspecs`).
 Life cycle, driven by :mod:`imupipe.pipeline.executor`:
 
 * build time: ``__init__(params, ctx)``; ``Source.schema()``;
-  ``Stage.negotiate(schema)``; ``Sink.accept(schemas)``. Nothing is read past
+  ``Stage.negotiate(schema)`` (``MultiInputStage.negotiate({input_id: schema})``);
+  ``Sink.accept(schemas)``. Nothing is read past
   headers and nothing is written.
-* run time: ``Sink.open()``; ``Source.batches()`` → ``Stage.process()`` →
-  ``Sink.write()``; at end of stream ``Stage.finish()``; always ``Sink.close()``
+* run time: ``Sink.open()``; ``Source.batches()`` → ``Stage.process(batch)``
+  (``MultiInputStage.process(batch, input_id)``) → ``Sink.write(batch, input_id)``;
+  at end of stream ``Stage.finish()``; always ``Sink.close()``
   and ``Source.close()``, also on error or Ctrl-C.
 """
 
@@ -109,8 +111,15 @@ class Source(Plugin):
 
 
 class Stage(Plugin):
+    """A node with inputs and one output stream.
+
+    The one-input form (``max_inputs = 1``, the default): ``negotiate(schema)`` and
+    ``process(batch)``. A stage that takes several inputs subclasses
+    :class:`MultiInputStage` instead, which gets the schemas and batches by input id.
+    """
+
     kind: ClassVar[Kind] = "stage"
-    #: Built-in stages take exactly one input; a plugin stage may take more.
+    #: How many inputs the stage takes; 1 is the one-input form (see MultiInputStage).
     max_inputs: ClassVar[int | None] = 1
 
     def required_fields(self) -> Mapping[str, tuple[str, ...]]:
@@ -131,6 +140,44 @@ class Stage(Plugin):
 
     def finish(self) -> Batch | None:
         """End of stream: return whatever is still buffered."""
+        return None
+
+    @classmethod
+    def takes_input_ids(cls) -> bool:
+        """Does this stage get its input ids (the several-input form)?"""
+        return issubclass(cls, MultiInputStage)
+
+
+class MultiInputStage(Stage):
+    """A stage with several inputs: it is told which input each schema and batch is from.
+
+    Build time: ``negotiate(schemas)`` gets ``{input_id: schema}`` in the order of the
+    node's ``inputs:`` list and returns the one output schema. Run time:
+    ``process(batch, input_id)`` for every batch of every input, ``input_ended(input_id)``
+    when one input's stream ends (the others may still run), ``finish()`` once all
+    have ended. The input ids are also in ``ctx.inputs``.
+    """
+
+    #: At least one input; None means any number.
+    max_inputs: ClassVar[int | None] = None
+    #: At least this many inputs (checked when the graph is built).
+    min_inputs: ClassVar[int] = 1
+
+    def negotiate(self, schemas: Mapping[str, Schema]) -> Schema:  # type: ignore[override]
+        """Check every input's schema and return the output schema (build time).
+
+        The default checks ``required_fields()`` on every input and returns
+        ``output_schema`` of the first one."""
+        for schema in schemas.values():
+            require_fields(schema, self.required_fields(), self.name)
+        return self.output_schema(next(iter(schemas.values())))
+
+    @abstractmethod
+    def process(self, batch: Batch, input_id: str) -> Batch | None:  # type: ignore[override]
+        """Take one batch from input ``input_id``; return output rows, None or fewer."""
+
+    def input_ended(self, input_id: str) -> Batch | None:
+        """Input ``input_id`` ended (others may continue): return rows now complete."""
         return None
 
 
