@@ -25,6 +25,9 @@ _SOURCE = {"csv": "csv", "mcap": "mcap", "bag": "rosbag", "ros2": "rosbag"}
 _SINK = {"csv": "csv", "mcap": "mcap", "bag": "rosbag", "ros2": "rosbag"}
 _SUFFIX = {".csv": "csv", ".mcap": "mcap", ".bag": "bag", ".db3": "ros2"}
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: formats that are read, not written (flight logs), by their first bytes
+READ_ONLY = {b"ULog\x01\x12\x35": "ulog", b"\xa3\x95\x80": "dataflash"}  # .ulg, .bin
+_SOURCE.update({fmt: fmt for fmt in READ_ONLY.values()})
 
 
 def _check_format(value: str | None, option: str) -> str | None:
@@ -33,8 +36,9 @@ def _check_format(value: str | None, option: str) -> str | None:
     v = value.strip().lower()
     aliases = {"ros1": "bag", "rosbag": "bag", "rosbag2": "ros2"}
     v = aliases.get(v, v)
-    if v not in FORMATS:
-        raise ConfigError(f"{option} {value!r}: use one of {', '.join(FORMATS)}")
+    readable = (*FORMATS, *READ_ONLY.values()) if option == "--from" else FORMATS
+    if v not in readable:
+        raise ConfigError(f"{option} {value!r}: use one of {', '.join(readable)}")
     return v
 
 
@@ -61,6 +65,9 @@ def detect_format(path: Path) -> str:
         return "bag"
     if head.startswith(b"SQLite format 3\x00"):
         return "ros2"
+    for magic, fmt in READ_ONLY.items():
+        if head.startswith(magic):
+            return fmt
     if path.name.lower().endswith(".csv.gz"):
         return "csv"
     if path.suffix.lower() in _SUFFIX:
@@ -189,7 +196,8 @@ def convert(
         typer.Argument(metavar="OUT", help="the output (written atomically)", show_default=False),
     ],
     from_: Annotated[
-        str | None, typer.Option("--from", help="input format: csv, mcap, bag, ros2")
+        str | None,
+        typer.Option("--from", help="input format: csv, mcap, bag, ros2, ulog, dataflash"),
     ] = None,
     to: Annotated[
         str | None, typer.Option("--to", help="output format: csv, mcap, bag, ros2")
@@ -212,6 +220,7 @@ def convert(
 ) -> None:
     """Convert a log between csv, mcap, bag (ROS 1) and ros2 (ROS 2 bag folder).
 
+    PX4 ULog (.ulg) and ArduPilot DataFlash (.bin) logs are read too, found by content.
     Formats come from the names (.csv, .mcap, .bag, a folder with metadata.yaml) or the
     content; --from/--to override. --start/--end keep start <= t < end: seconds from the
     first sample, or absolute t_ns (integers >= 1e15).

@@ -16,7 +16,7 @@ import numpy as np
 import typer
 
 from imupipe.cli.common import guarded
-from imupipe.cli.convert import FORMATS, _check_format, detect_format
+from imupipe.cli.convert import FORMATS, READ_ONLY, _check_format, detect_format
 from imupipe.errors import ConfigError, DataError
 from imupipe.formats.mcap_info import (
     GAP_FACTOR,
@@ -148,6 +148,7 @@ def summarize_csv(path: Path) -> dict[str, Any]:
 def format_other_text(s: dict[str, Any], *, max_gaps_per_topic: int = 10) -> str:
     """The text report for bags and CSV (the same layout as MCAP's)."""
     names = {"bag": "ROS 1 bag", "ros2": "ROS 2 bag", "csv": "CSV (canonical imupipe)"}
+    names.update(ulog="PX4 ULog", dataflash="ArduPilot DataFlash")
     out = [f"file:        {s['path']}"]
     fmt = names.get(s["format"], s["format"])
     if s.get("storage"):
@@ -212,16 +213,37 @@ def summarize(path: Path, fmt: str) -> dict[str, Any]:
             raise DataError(str(exc)) from None
     if fmt in ("bag", "ros2"):
         return summarize_bag(path)
+    if fmt in READ_ONLY.values():
+        return summarize_flight_log(path, fmt)
     return summarize_csv(path)
+
+
+def summarize_flight_log(path: Path, fmt: str) -> dict[str, Any]:
+    """PX4 ULog and ArduPilot DataFlash: one entry per topic (message type) instance."""
+    if fmt == "ulog":
+        from imupipe.formats.ulog import summarize_ulog as summarize_log
+    else:
+        from imupipe.formats.dataflash import summarize_dataflash as summarize_log
+    if path.is_dir():
+        raise ConfigError(f"{path} is a folder, not a {fmt} file")
+    try:
+        return summarize_log(path)
+    except ValueError as exc:  # ULogError, DataFlashError
+        raise DataError(str(exc)) from None
 
 
 def info(
     log: Annotated[
-        Path, typer.Argument(help="an MCAP file, a ROS 1 .bag, a ROS 2 bag folder or a CSV")
+        Path,
+        typer.Argument(
+            help="an MCAP file, a ROS 1 .bag, a ROS 2 bag folder, a CSV, a PX4 .ulg or an "
+            "ArduPilot .bin"
+        ),
     ],
     json_: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
     from_: Annotated[
-        str | None, typer.Option("--from", help=f"the format: {', '.join(FORMATS)}")
+        str | None,
+        typer.Option("--from", help=f"the format: {', '.join((*FORMATS, *READ_ONLY.values()))}"),
     ] = None,
 ) -> None:
     """Show what a log holds: topics (or CSV fields), counts, rates, time span, gaps.

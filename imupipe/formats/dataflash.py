@@ -16,6 +16,7 @@ counted; a record cut off at the end of the file is dropped.
 
 from __future__ import annotations
 
+import contextlib
 import mmap
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -195,10 +196,8 @@ class DataFlashLog:
     def close(self) -> None:
         self.buf = np.empty(0, np.uint8)
         if getattr(self, "_map", None) is not None:
-            try:
+            with contextlib.suppress(BufferError):  # a view still alive goes with it
                 self._map.close()
-            except BufferError:  # a view is still alive; it goes with the object
-                pass
             self._map = None
         self._file.close()
 
@@ -236,8 +235,9 @@ class DataFlashLog:
             out[:] = self.buf[idx].reshape(-1)
         return out.view(fmt.dtype())
 
-    def rounds(self, names: set[str]) -> Iterator[ScanResult]:
-        """Scan the file once; yield the offsets of the records of ``names``, in rounds of
+    def rounds(self, names: set[str] | None) -> Iterator[ScanResult]:
+        """Scan the file once; yield the offsets of the records of ``names`` (None: of
+        every type), in rounds of
         at most :data:`ROUND` records, in file order. FMT, FMTU, UNIT and MULT records
         are read on the way (``formats`` has units and multipliers before a round that
         uses them, as FMTU precedes its data in ArduPilot's logs)."""
@@ -268,7 +268,7 @@ class DataFlashLog:
             for off in found[types == FMT_TYPE]:
                 self._learn_fmt(int(off))
             for t, fmt in self.formats.items():
-                want[t] = fmt.name in names or fmt.name in meta
+                want[t] = names is None or fmt.name in names or fmt.name in meta
             want[FMT_TYPE] = True
             if result:
                 yield ScanResult(result)
@@ -283,7 +283,7 @@ class DataFlashLog:
         elif fmt.name == "MULT":
             for r in rec:
                 # logged as a double; DFReader rounds to 7 significant digits likewise
-                self.mult_table[chr(int(r["Id"]))] = float("%.7g" % float(r["Mult"]))
+                self.mult_table[chr(int(r["Id"]))] = float(f"{float(r['Mult']):.7g}")
         else:  # FMTU
             for r in rec:
                 target = self.formats.get(int(r["FmtType"]))
@@ -298,6 +298,70 @@ class DataFlashLog:
                         target.mults[col] = self.mult_table[m]
 
 
+def summarize_dataflash(path: Path) -> dict:
+    """The ``imupipe info`` object for a DataFlash log: one entry per message type (and
+    per instance, ``IMU[1]``, where the type has an instance column), times from TimeUS."""
+    from imupipe.formats.mcap_info import GAP_FACTOR, topic_stats
+
+    log = DataFlashLog(path)
+    times: dict[tuple[str, int | None], list[np.ndarray]] = {}
+    try:
+        for found in log.rounds(None):
+            for t, offsets in found.offsets.items():
+                fmt = log.formats[t]
+                cols = fmt.columns
+                if "TimeUS" in cols:
+                    sel = ["TimeUS"]
+                elif "TimeMS" in cols:
+                    sel = ["TimeMS"]
+                else:
+                    times.setdefault((fmt.name, None), []).append(np.zeros(len(offsets), np.int64))
+                    continue
+                rec = log.records(fmt, offsets)
+                scale = 1000 if sel[0] == "TimeUS" else 1_000_000
+                tns = rec[sel[0]].astype(np.int64) * scale
+                inst = fmt.instance_field
+                if inst is None:
+                    times.setdefault((fmt.name, None), []).append(tns)
+                    continue
+                ids = rec[inst]
+                for i in np.unique(ids):
+                    times.setdefault((fmt.name, int(i)), []).append(tns[ids == i])
+        skipped, truncated = log.skipped, log.truncated
+    finally:
+        log.close()
+    entries = []
+    for (name, inst), parts in sorted(times.items(), key=lambda kv: (kv[0][0], kv[0][1] or 0)):
+        t = np.concatenate(parts)
+        label = name if not inst else f"{name}[{inst}]"
+        has_time = bool(t.any())
+        e = topic_stats(label, name, t if has_time else np.empty(0, np.int64), encoding="dataflash")
+        e["count"] = len(t)
+        entries.append(e)
+    firsts = [e["first_ns"] for e in entries if e["first_ns"] is not None]
+    lasts = [e["last_ns"] for e in entries if e["last_ns"] is not None]
+    start, end = (min(firsts), max(lasts)) if firsts else (None, None)
+    warnings = []
+    if skipped:
+        warnings.append(f"skipped {skipped} bad bytes")
+    if truncated:
+        warnings.append("the last record is cut off")
+    sensors = {"IMU", "IMU2", "IMU3", "MAG", "MAG2", "MAG3", "BARO", "BAR2", "BAR3"}
+    return {
+        "path": str(path),
+        "format": "dataflash",
+        "messages": sum(e["count"] for e in entries),
+        "topics": entries,
+        "imu_topics": sorted(e["topic"] for e in entries if e["type"] in sensors),
+        "start_ns": start,
+        "end_ns": end,
+        "duration_s": None if start is None else (end - start) / 1e9,
+        "size_bytes": Path(path).stat().st_size,
+        "gap_factor": GAP_FACTOR,
+        "warnings": warnings,
+    }
+
+
 __all__ = [
     "FMT_LEN",
     "FMT_TYPE",
@@ -306,5 +370,6 @@ __all__ = [
     "DataFlashLog",
     "MessageFormat",
     "ScanResult",
+    "summarize_dataflash",
     "values",
 ]

@@ -108,9 +108,6 @@ def present(a: Alignment, mask: np.ndarray | None) -> np.ndarray:
     return a.ok & mask[a.lo] & mask[a.hi]
 
 
-
-
-
 @dataclass
 class AlignedInput:
     """One input of an :class:`Aligner`: its schema, the fields taken and how."""

@@ -221,7 +221,7 @@ class DataFlashSource(Source):
             )
             for key in plan
         }
-        for key, inp in inputs.items():
+        for inp in inputs.values():
             inp.fields = inp.schema.names
         self.aligner = aligner = Aligner("imu", inputs)
         self._log = log = self._open()

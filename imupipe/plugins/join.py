@@ -119,13 +119,13 @@ class JoinStage(MultiInputStage):
                         field=name,
                         param="fields",
                     )
-                if input_id != self.rate_id and self.method(input_id) == "linear":
-                    if f.dtype != FLOAT:
-                        raise SchemaMismatch(
-                            f"input '{input_id}': linear interpolation of the integer field "
-                            f"'{name}' [{f.unit}]; use method hold or nearest for it",
-                            field=name,
-                        )
+                linear = input_id != self.rate_id and self.method(input_id) == "linear"
+                if linear and f.dtype != FLOAT:
+                    raise SchemaMismatch(
+                        f"input '{input_id}': linear interpolation of the integer field "
+                        f"'{name}' [{f.unit}]; use method hold or nearest for it",
+                        field=name,
+                    )
                 owner[name] = input_id
                 fields.append(f)
             self.taken[input_id] = list(names)
