@@ -79,15 +79,21 @@ class MessageFormat:
     units: dict[str, str] = field(default_factory=dict)
     mults: dict[str, float] = field(default_factory=dict)
 
-    def dtype(self) -> np.dtype:
-        """The structured dtype of a whole record (3 header bytes, then the columns)."""
+    def packed_dtype(self) -> np.dtype:
+        """The columns as packed by the format (3 header bytes first), without padding."""
         names, types = ["_head"], ["V3"]
         for col, ch in zip(self.columns, self.format, strict=False):
             if ch not in _FORMATS:
                 raise DataFlashError(f"message {self.name}: unknown format character {ch!r}")
             names.append(col)
             types.append(("<i2", (32,)) if ch == "a" else _FORMATS[ch][0])
-        dt = np.dtype({"names": names, "formats": types})
+        return np.dtype({"names": names, "formats": types})
+
+    def dtype(self) -> np.dtype:
+        """The structured dtype of a whole record of ``length`` bytes."""
+        dt = self.packed_dtype()
+        names = list(dt.names)
+        types = [dt.fields[n][0] for n in names]
         if dt.itemsize > self.length:
             raise DataFlashError(
                 f"message {self.name}: format {self.format!r} needs {dt.itemsize} bytes, "
@@ -166,8 +172,9 @@ class ScanResult:
 class DataFlashLog:
     """A DataFlash file, memory-mapped; :meth:`rounds` yields the wanted records."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, *, backend: str = "auto"):
         self.path = Path(path)
+        self.backend = backend  # of the scanning loop: auto, numba or python
         self._file = self.path.open("rb")
         size = self.path.stat().st_size
         if size == 0:
@@ -203,7 +210,7 @@ class DataFlashLog:
 
     def _kernel(self):
         expected = self.buf.shape[0] // 40  # about one record per 40 bytes
-        if auto_backend(expected=expected) == "numba":
+        if auto_backend(self.backend, expected=expected) == "numba":
             return jit_kernel(_scan)
         return _scan
 

@@ -182,6 +182,8 @@ class Aligner:
         if rate.rows == 0:
             return None
         cut = self._cutoff()
+        if cut is not None and rate.chunks[0].t_ns[0] >= cut:
+            return None  # nothing ready: do not join the waiting chunks
         pending = rate.joined()
         n = len(pending) if cut is None else int(np.searchsorted(pending.t_ns, cut, "left"))
         if n == 0:

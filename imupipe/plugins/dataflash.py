@@ -212,7 +212,7 @@ class DataFlashSource(Source):
         by_type = {key: fmt.type for key, (fmt, _) in plan.items()}
         inputs = {
             key: AlignedInput(
-                schema.select([n for n in ("accel", "gyro", "temp") if n in schema])
+                schema.select(["accel", "gyro", *(["temp"] if self.params.temp == "imu" else [])])
                 if key == "imu"
                 else schema.select(["mag" if key == "mag" else "temp"]),
                 [],
