@@ -318,5 +318,7 @@ def test_one_input_stage_given_two_inputs_is_a_clear_build_error(tmp_path):
     mod = ModuleType("old_stage")
     mod.imupipe_register_plugins = api.hookimpl(lambda register: register(Old))
     text = join_graph().replace("plugin: join", "plugin: old")
-    with pytest.raises(GraphError, match="one-input Stage .* subclasses imupipe.api.MultiInputStage"):
+    with pytest.raises(
+        GraphError, match=r"one-input Stage .* subclasses imupipe\.api\.MultiInputStage"
+    ):
         run_yaml(text, tmp_path, data={"a": A, "b": B}, registry=make_registry(mod))

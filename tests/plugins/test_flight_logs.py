@@ -171,7 +171,7 @@ def test_dataflash_source_new_layout_instance_field_and_baro_temp(tmp_path):
     i, ok = held(out.t_ns, np.array([m.TimeUS * 1000 for m in baro]), 500_000_000)
     # Temp is format 'c' (centi-degrees): DFReader divides by 100 itself; MULT is not applied twice
     assert np.array_equal(out["temp"][ok], np.array([m.Temp for m in baro])[i][ok])
-    assert 20 <= out["temp"][ok].min() and out["temp"][ok].max() <= 40
+    assert out["temp"][ok].min() >= 20 and out["temp"][ok].max() <= 40
 
 
 def test_dataflash_source_missing_instance_is_a_located_error(tmp_path):
@@ -253,4 +253,6 @@ def test_ulog_bad_file_is_a_located_error(tmp_path):
     with pytest.raises(GraphError, match="not a ULog file"):
         run_yaml(graph(f"{{plugin: ulog, path: {bad}}}"), tmp_path)
     with pytest.raises(GraphError, match="no vehicle_imu instance 7"):
-        run_yaml(graph(f"{{plugin: ulog, path: {ULG}, imu_topic: vehicle_imu, instance: 7}}"), tmp_path)
+        run_yaml(
+            graph(f"{{plugin: ulog, path: {ULG}, imu_topic: vehicle_imu, instance: 7}}"), tmp_path
+        )
