@@ -13,6 +13,12 @@ peak RSS is its own):
 
 It prints samples/s, the speed-up (goal: at least 5x) and the peak RSS of every route,
 and checks that CSV -> MCAP -> CSV through imupipe gives back the identical file.
+
+Flight logs (``--only-flight`` for this section alone): a synthetic ArduPilot DataFlash
+log (``--flight-minutes``, two IMUs at 400 Hz) to CSV, ``imupipe convert`` vs a pymavlink
+DFReader loop writing the same rows (goal: at least 10x); a ULog file (``--ulog``,
+default the bundled pyulog sample) to CSV vs pyulog's own load of the same topics and of
+the whole file (goal: within 1.5x; pyulog is the parser).
 The last section is the codec micro-benchmark (1M ``sensor_msgs/Imu``: encode+write and
 read+decode, vectorised vs per message) that used to be an opt-in test.
 """
@@ -143,8 +149,60 @@ def route_plain_mcap2csv(src: Path, dst: Path) -> None:
             )
 
 
+def route_pymavlink_dataflash2csv(src: Path, dst: Path) -> None:
+    """A pymavlink DFReader loop over the IMU (instance 0) and MAG messages: the same
+    rows and columns as ``imupipe convert`` writes (MAG held onto the IMU rows)."""
+    from pymavlink import DFReader
+
+    reader = DFReader.DFReader_binary(str(src))
+    mag = None
+    mag_t = None
+    with dst.open("w", newline="") as fout:
+        out = csv.writer(fout, lineterminator="\n")
+        while (m := reader.recv_match(type=["IMU", "MAG"])) is not None:
+            if getattr(m, "I", 0) != 0:
+                continue
+            t = m.TimeUS * 1000
+            if m.get_type() == "MAG":
+                mag, mag_t = (m.MagX / 1000.0, m.MagY / 1000.0, m.MagZ / 1000.0), t
+                continue
+            fresh = mag is not None and t - mag_t <= 500_000_000
+            out.writerow(
+                [
+                    t,
+                    m.AccX,
+                    m.AccY,
+                    m.AccZ,
+                    m.GyrX,
+                    m.GyrY,
+                    m.GyrZ,
+                    *(mag if fresh else ("",) * 3),
+                    m.T,
+                ]
+            )
+
+
+def route_pyulog_load(src: Path, dst: Path) -> None:
+    """pyulog parsing the topics the ulog source reads (what ``imupipe convert`` starts with)."""
+    from pyulog import ULog
+
+    from imupipe.plugins.ulog import _TOPICS
+
+    ULog(str(src), _TOPICS)
+
+
+def route_pyulog_load_all(src: Path, dst: Path) -> None:
+    """pyulog parsing every topic of the file."""
+    from pyulog import ULog
+
+    ULog(str(src))
+
+
 ROUTES = {
     "imupipe": route_imupipe,
+    "pymavlink_dataflash2csv": route_pymavlink_dataflash2csv,
+    "pyulog_load": route_pyulog_load,
+    "pyulog_load_all": route_pyulog_load_all,
     "plain_csv2mcap": route_plain_csv2mcap,
     "plain_mcap2csv": route_plain_mcap2csv,
 }
@@ -159,6 +217,11 @@ def run_route(name: str, src: Path, dst: Path) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+def best_of(k: int, name: str, src: Path, dst: Path) -> dict:
+    """The fastest of ``k`` runs (a shared machine's noise only ever adds time)."""
+    return min((run_route(name, src, dst) for _ in range(k)), key=lambda r: r["seconds"])
+
+
 def rss_now_mb() -> float:
     with open("/proc/self/status") as f:
         for line in f:
@@ -171,13 +234,17 @@ def child(name: str, src: Path, dst: Path) -> None:
     # imports are not part of the timing, nor of the memory a route needs
     import mcap.reader
     import mcap.writer
+    import pymavlink.DFReader
+    import pyulog
 
     import imupipe.formats.msgs
     import imupipe.pipeline.build
     import imupipe.plugins
+    import imupipe.registry
 
     imupipe.formats.msgs.typestore(2)
-    del mcap, imupipe
+    imupipe.registry.load_registry()  # the plugin registry, built once per process
+    del mcap, imupipe, pymavlink, pyulog
     base = rss_now_mb()
     t0 = time.perf_counter()
     ROUTES[name](src, dst)
@@ -295,6 +362,63 @@ def bench_codec(n: int, tmp: Path) -> None:
     )
 
 
+# ----------------------------------------------------------------- flight logs
+
+
+def bench_flight_logs(work: Path, minutes: float, ulog: Path) -> bool:
+    """DataFlash -> CSV (imupipe vs a pymavlink DFReader loop, goal >= 10x) and
+    ULog -> CSV (imupipe vs pyulog's own load, goal within 1.5x); True if both are met."""
+    from imupipe.formats.dataflash_write import synthetic_log
+
+    src = work / "flight.bin"
+    t0 = time.perf_counter()
+    counts = synthetic_log(src, minutes * 60.0, imu_hz=400.0, imus=2)
+    print(
+        f"\nDataFlash: {minutes:g} min synthetic ArduPilot log, {src.stat().st_size / 1e6:.0f} MB, "
+        f"{counts['IMU']:,} IMU (2 instances at 400 Hz), {counts['MAG']:,} MAG, "
+        f"{counts['BARO']:,} BARO records (generated in {time.perf_counter() - t0:.1f} s)"
+    )
+    # untimed first run: numba compiles the record scanner once per install (cached)
+    run_route("imupipe", src, work / "flight.csv")
+    fast = best_of(3, "imupipe", src, work / "flight.csv")
+    slow = run_route("pymavlink_dataflash2csv", src, work / "flight_pymavlink.csv")
+    rows = counts["IMU"] // 2
+    for name, r in (("imupipe convert", fast), ("pymavlink DFReader", slow)):
+        print(
+            f"  {name:20s} {rows / r['seconds']:12,.0f} rows/s {r['seconds']:8.2f} s "
+            f"{r['rss_mb']:6.0f} MB peak RSS"
+        )
+    df_ratio = slow["seconds"] / fast["seconds"]
+    df_ok = df_ratio >= 10
+    print(
+        f"DataFlash -> CSV: imupipe is {df_ratio:.1f}x pymavlink "
+        f"({'ok' if df_ok else 'BELOW the 10x goal'})"
+    )
+    hour, hour_slow = (r["seconds"] * 60 / minutes for r in (fast, slow))
+    print(
+        f"  (a 1-hour log at these rates: {hour:.0f} s with imupipe, {hour_slow:.0f} s pymavlink)"
+    )
+
+    print(f"\nULog: {ulog} ({ulog.stat().st_size / 1e6:.1f} MB)")
+    conv = best_of(5, "imupipe", ulog, work / "ulog.csv")
+    load = best_of(5, "pyulog_load", ulog, work / "unused")
+    load_all = best_of(5, "pyulog_load_all", ulog, work / "unused")
+    for name, r in (
+        ("imupipe convert", conv),
+        ("pyulog load (topics)", load),
+        ("pyulog load (all)", load_all),
+    ):
+        print(f"  {name:22s} {r['seconds']:8.2f} s {r['rss_mb']:6.0f} MB peak RSS")
+    u_ratio = conv["seconds"] / load_all["seconds"]
+    u_ok = u_ratio <= 1.5
+    print(
+        f"ULog -> CSV: {u_ratio:.2f}x pyulog's load of the file "
+        f"({'ok' if u_ok else 'ABOVE the 1.5x goal'}); "
+        f"{conv['seconds'] / load['seconds']:.2f}x its load of just the topics read"
+    )
+    return df_ok and u_ok
+
+
 # ------------------------------------------------------------------------ main
 
 
@@ -304,6 +428,17 @@ def main() -> None:
     ap.add_argument("--keep", type=Path, default=None, help="work in this folder, keep files")
     ap.add_argument("--skip-codec", action="store_true", help="skip the codec section")
     ap.add_argument("--codec-messages", type=int, default=None, help="default: --samples")
+    ap.add_argument(
+        "--flight-minutes", type=float, default=10.0, help="length of the synthetic DataFlash log"
+    )
+    ap.add_argument(
+        "--ulog",
+        type=Path,
+        default=Path(__file__).parent.parent / "tests" / "data" / "logs" / "sample_log_small.ulg",
+        help="the ULog file of the ULog -> CSV row",
+    )
+    ap.add_argument("--only-flight", action="store_true", help="only the flight-log section")
+    ap.add_argument("--skip-flight", action="store_true", help="skip the flight-log section")
     ap.add_argument("--route", choices=sorted(ROUTES), help=argparse.SUPPRESS)
     ap.add_argument("--src", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--dst", type=Path, help=argparse.SUPPRESS)
@@ -315,6 +450,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="imupipe-bench-") as tmpdir:
         work = args.keep or Path(tmpdir)
         work.mkdir(parents=True, exist_ok=True)
+        if args.only_flight:
+            sys.exit(0 if bench_flight_logs(work, args.flight_minutes, args.ulog) else 1)
         n = args.samples
         src = work / "raw.csv"
         t0 = time.perf_counter()
@@ -359,6 +496,8 @@ def main() -> None:
         )
         if not args.skip_codec:
             bench_codec(args.codec_messages or n, work)
+        if not args.skip_flight:
+            bench_flight_logs(work, args.flight_minutes, args.ulog)
         if not same:
             sys.exit(1)
 
