@@ -52,6 +52,7 @@ nav:
       - Algorithm: algorithm.md
       - Serial and the board: serial.md
       - Log formats: formats.md
+      - Flight logs and joins: flight-logs.md
       - Accuracy: accuracy.md
       - Scaling: scaling.md
   - Plugins:

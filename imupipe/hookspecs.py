@@ -26,8 +26,10 @@ def imupipe_register_plugins(register: Callable[[type], None]) -> None:
     """Register sources, stages and sinks.
 
     Call ``register(cls)`` once per plugin class. The class subclasses
-    :class:`imupipe.api.Source`, :class:`~imupipe.api.Stage` or
-    :class:`~imupipe.api.Sink` and sets ``name``, ``summary`` and ``Params``.
+    :class:`imupipe.api.Source`, :class:`~imupipe.api.Stage` (one input:
+    ``negotiate(schema)``, ``process(batch)``), :class:`~imupipe.api.MultiInputStage`
+    (several inputs: ``negotiate({input_id: schema})``, ``process(batch, input_id)``)
+    or :class:`~imupipe.api.Sink` and sets ``name``, ``summary`` and ``Params``.
     The pair (kind, name) must be unique across every installed distribution.
     """
 
