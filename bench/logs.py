@@ -14,13 +14,15 @@ peak RSS is its own):
 It prints samples/s, the speed-up (goal: at least 5x) and the peak RSS of every route,
 and checks that CSV -> MCAP -> CSV through imupipe gives back the identical file.
 
-Flight logs (``--only-flight`` for this section alone): a synthetic ArduPilot DataFlash
-log (``--flight-minutes``, two IMUs at 400 Hz) to CSV, ``imupipe convert`` vs a pymavlink
-DFReader loop writing the same rows (goal: at least 10x); a ULog file (``--ulog``,
-default the bundled pyulog sample) to CSV vs pyulog's own load of the same topics and of
-the whole file (goal: within 1.5x; pyulog is the parser).
-The last section is the codec micro-benchmark (1M ``sensor_msgs/Imu``: encode+write and
+The codec micro-benchmark (1M ``sensor_msgs/Imu``: encode+write and
 read+decode, vectorised vs per message) that used to be an opt-in test.
+
+Then the flight logs (``--only-flight`` for this section alone): a synthetic ArduPilot
+DataFlash log (``--flight-minutes``, two IMUs at 400 Hz) to CSV, ``imupipe convert`` vs a
+pymavlink DFReader loop writing the same rows (goal: at least 10x); a ULog file
+(``--ulog``, default pyulog's 4 MB sample.ulg, bundled in tests/data/logs) to CSV vs
+pyulog's own load of the whole file and of the topics read (goal: within 1.5x of the
+former; pyulog is the parser).
 """
 
 from __future__ import annotations
@@ -434,7 +436,7 @@ def main() -> None:
     ap.add_argument(
         "--ulog",
         type=Path,
-        default=Path(__file__).parent.parent / "tests" / "data" / "logs" / "sample_log_small.ulg",
+        default=Path(__file__).parent.parent / "tests" / "data" / "logs" / "sample.ulg",
         help="the ULog file of the ULog -> CSV row",
     )
     ap.add_argument("--only-flight", action="store_true", help="only the flight-log section")

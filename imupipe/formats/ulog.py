@@ -61,6 +61,11 @@ TOPICS: dict[str, dict[str, Vector]] = {
     "sensor_mag": {"mag": Vector(("x", "y", "z"), "gauss")},
 }
 
+#: PX4 < 1.9 logged the magnetometer on the sensor_combined rows
+SENSOR_COMBINED_MAG = Vector(
+    ("magnetometer_ga[0]", "magnetometer_ga[1]", "magnetometer_ga[2]"), "gauss"
+)
+
 #: topics with a temperature in degC, and its field
 TEMPERATURE = {
     "vehicle_imu_status": "temperature_accel",

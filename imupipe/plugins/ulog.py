@@ -42,8 +42,12 @@ class ULogParams(Params):
     instance: int = ParamField(
         0, ge=0, description="instance (multi_id) of vehicle_imu / sensor_gyro / sensor_accel"
     )
-    mag_topic: Literal["auto", "vehicle_magnetometer", "sensor_mag", "none"] = ParamField(
-        "auto", description="mag from this topic; auto: the first present, none: no mag"
+    mag_topic: Literal["auto", "vehicle_magnetometer", "sensor_mag", "sensor_combined", "none"] = (
+        ParamField(
+            "auto",
+            description="mag from this topic (sensor_combined: its magnetometer_ga, PX4 < 1.9); "
+            "auto: the first present, none: no mag",
+        )
     )
     mag_instance: int = ParamField(0, ge=0, description="instance of the mag topic")
     temp: Literal["auto", "imu", "baro", "none"] = ParamField(
@@ -149,6 +153,7 @@ class ULogSource(Source):
             ok = rel != ul.RELATIVE_TIMESTAMP_INVALID
             masks["accel"] = None if ok.all() else ok
             t = data["timestamp"].astype(np.int64) * 1000
+            self._inline = dict(data)  # PX4 < 1.9 also logged mag and baro here
         else:
             t = ul.time_ns(data)
         return choice, Batch(t, {}, {}).with_columns(cols, masks)
@@ -156,10 +161,17 @@ class ULogSource(Source):
     def _secondary(self, imu: str) -> None:
         p = self.params
         present = ul.instances(self._load())
+        inline = getattr(self, "_inline", {})
         mag = p.mag_topic
         if mag == "auto":
             mag = next((m for m in MAG_ORDER if m in present), "none")
-        if mag != "none":
+            if mag == "none" and "magnetometer_ga[0]" in inline:
+                mag = "sensor_combined"
+        if mag == "sensor_combined":  # the row's own (held by PX4), no join needed
+            m, _ = ul.vector(inline, ul.SENSOR_COMBINED_MAG)
+            ok = inline["magnetometer_timestamp_relative"] != ul.RELATIVE_TIMESTAMP_INVALID
+            self._rows = self._rows.with_columns({"mag": m}, {"mag": ok})
+        elif mag != "none":
             data = self._need(mag, p.mag_instance, "mag_instance")
             m, _ = ul.vector(data, ul.TOPICS[mag]["mag"])
             self._parts["mag"] = (Batch(ul.time_ns(data), {"mag": m}), "hold", "mag")
@@ -181,6 +193,12 @@ class ULogSource(Source):
             data = ul.topic(self._load(), "sensor_baro", p.baro_instance)
             if data is not None:
                 temp = ("sensor_baro", data)
+            elif "baro_temp_celcius" in inline:  # PX4 < 1.9: on the sensor_combined rows
+                ok = inline["baro_timestamp_relative"] != ul.RELATIVE_TIMESTAMP_INVALID
+                if ok.any():  # (a log without a baro marks every row invalid: no temp)
+                    values = inline["baro_temp_celcius"].astype(np.float64)
+                    self._rows = self._rows.with_columns({"temp": values}, {"temp": ok})
+                return
             elif p.temp == "baro":
                 self._need("sensor_baro", p.baro_instance, "baro_instance")
         if temp is not None:
@@ -190,14 +208,13 @@ class ULogSource(Source):
 
     def schema(self) -> Schema:
         if self._schema is None:
-            imu, rows = self._imu()
+            imu, self._rows = self._imu()
             self._secondary(imu)
-            self._rows = rows
             self.imu_topic = imu
             fields = [Field("accel", (3,), "m/s^2", FLOAT), Field("gyro", (3,), "rad/s", FLOAT)]
-            if "mag" in self._parts:
+            if "mag" in self._parts or "mag" in self._rows.columns:
                 fields.append(Field("mag", (3,), "gauss", FLOAT))
-            if "temp" in self._parts:
+            if "temp" in self._parts or "temp" in self._rows.columns:
                 fields.append(Field("temp", (), "degC", FLOAT))
             meta = {"source": "ulog", "path": str(self.path), "imu_topic": imu}
             self._schema = Schema(tuple(fields), meta)

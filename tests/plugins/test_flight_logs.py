@@ -256,3 +256,19 @@ def test_ulog_bad_file_is_a_located_error(tmp_path):
         run_yaml(
             graph(f"{{plugin: ulog, path: {ULG}, imu_topic: vehicle_imu, instance: 7}}"), tmp_path
         )
+
+
+def test_ulog_old_sensor_combined_carries_mag_and_baro_temp(tmp_path):
+    # PX4 < 1.9 (pyulog's sample.ulg): magnetometer_ga (and baro_temp_celcius) on the rows
+    old = LOGS / "sample.ulg"
+    sc = next(d.data for d in ULog(str(old)).data_list if d.name == "sensor_combined")
+    out = run_yaml(graph(f"{{plugin: ulog, path: {old}}}"), tmp_path).output("out")
+    assert np.array_equal(out.t_ns, sc["timestamp"].astype(np.int64) * 1000)
+    mag = np.stack([sc[f"magnetometer_ga[{i}]"] for i in range(3)], axis=1).astype(np.float64)
+    mag_ok = sc["magnetometer_timestamp_relative"] != 2147483647
+    m = out.mask("mag")
+    assert np.array_equal(np.ones(len(out), bool) if m is None else m, mag_ok)
+    assert np.array_equal(out["mag"][mag_ok], mag[mag_ok])
+    # its baro_timestamp_relative is invalid on every row (no baro logged): no temp field
+    assert (sc["baro_timestamp_relative"] == 2147483647).all()
+    assert "temp" not in out.columns
