@@ -4,13 +4,13 @@
 #   imupipe run examples/ulog_to_foxglove.yaml
 #   imupipe run examples/ulog_to_foxglove.yaml --set sources.log.path=my_flight.ulg
 #
-# The log is pyulog's public sample (BSD-3-Clause, tests/data/logs/README.md):
+# The log is pyulog's public sample (BSD-3-Clause, data/px4/README.md):
 # sensor_combined at about 200 Hz, vehicle_magnetometer held onto its rows.
 imupipe: 1
 description: PX4 ULog -> robust orientation -> MCAP (Foxglove)
 
 sources:
-  log: {plugin: ulog, path: ../tests/data/logs/sample_log_small.ulg, imu_topic: sensor_combined}
+  log: {plugin: ulog, path: data/px4/sample_log_small.ulg, imu_topic: sensor_combined}
 
 stages:
   init: {plugin: dcm_init, inputs: [log]}

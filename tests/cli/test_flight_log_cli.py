@@ -140,7 +140,7 @@ def test_example_phone_to_mcap_interpolates_the_gyroscope(tmp_path):
 
 def test_example_ulog_to_foxglove(tmp_path):
     text = (REPO / "examples" / "ulog_to_foxglove.yaml").read_text()
-    text = text.replace("../tests/data/logs/", f"{REPO}/tests/data/logs/")
+    text = text.replace("data/px4/", f"{REPO}/examples/data/px4/")
     text = text.replace("out/ulog_orientation.mcap", str(tmp_path / "o.mcap"))
     run_yaml(text, tmp_path)
     info = json.loads(imupipe("info", tmp_path / "o.mcap", "--json").stdout)
