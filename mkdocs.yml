@@ -67,6 +67,7 @@ nav:
       - Calibrating your board: calibration.md
       - Log formats: formats.md
       - Viewing in Foxglove: viewing.md
+      - Flight logs and joins: flight-logs.md
       - Accuracy: accuracy.md
       - Scaling: scaling.md
   - Plugins:

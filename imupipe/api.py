@@ -4,7 +4,14 @@ from imupipe.errors import DataError, ParamError, SchemaMismatch
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.params import FilePath, Params
-from imupipe.pipeline.plugin import NodeContext, Sink, Source, Stage, require_fields
+from imupipe.pipeline.plugin import (
+    MultiInputStage,
+    NodeContext,
+    Sink,
+    Source,
+    Stage,
+    require_fields,
+)
 from imupipe.pipeline.schema import FLOAT, INT, Field, Schema
 
 __all__ = [
@@ -14,6 +21,7 @@ __all__ = [
     "DataError",
     "Field",
     "FilePath",
+    "MultiInputStage",
     "NodeContext",
     "ParamError",
     "Params",

@@ -36,8 +36,11 @@ BUILTIN_MODULES: tuple[str, ...] = (
     "imupipe.plugins.calibration",
     "imupipe.plugins.console",
     "imupipe.plugins.csvfile",
+    "imupipe.plugins.dataflash",
     "imupipe.plugins.declination",
     "imupipe.plugins.evaluate",
+    "imupipe.plugins.foxglove",
+    "imupipe.plugins.join",
     "imupipe.plugins.mcapfile",
     "imupipe.plugins.orientation",
     "imupipe.plugins.peers",
@@ -46,6 +49,7 @@ BUILTIN_MODULES: tuple[str, ...] = (
     "imupipe.plugins.rosbag",
     "imupipe.plugins.serialport",
     "imupipe.plugins.trim",
+    "imupipe.plugins.ulog",
 )
 
 #: Key of the load-error list in the ``origins`` map of :func:`make_plugin_manager`.
