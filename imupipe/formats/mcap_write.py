@@ -49,7 +49,7 @@ import os
 import struct
 import time
 import zlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from concurrent import futures
 from concurrent.futures import Future, ThreadPoolExecutor
 from importlib.metadata import PackageNotFoundError, version
@@ -324,13 +324,19 @@ class McapLogWriter:
                 raise KeyError(f"topic {topic!r} is not an imupipe topic; give its msgtype")
             msgtype = rc.TOPICS[topic].msgtype
         sid = self.add_schema(msgtype, ros2_schema(msgtype) if schema is None else schema)
+        meta = dict(metadata or {})
+        if self.profile == "ros2" and "offered_qos_profiles" not in meta:
+            # the ROS 2 profile's channel metadata (what rosbag2's mcap storage writes)
+            from imupipe.formats.ros2_meta import qos_yaml
+
+            meta["offered_qos_profiles"] = qos_yaml()
         cid = len(self._channels) + 1
         channel = Channel(
             id=cid,
             topic=topic,
             message_encoding=message_encoding,
             schema_id=sid,
-            metadata=dict(metadata or {}),
+            metadata=meta,
         )
         b = RecordBuilder()
         channel.write(b)
@@ -452,6 +458,163 @@ class McapLogWriter:
         ):
             self.flush()
 
+    def write_multi(self, parts: Sequence[tuple[str, Any, Any, Any]]) -> None:
+        """Write the messages of several topics, merged into log-time order.
+
+        ``parts`` holds ``(topic, log_time_ns, publish_time_ns, payloads)`` as for
+        :meth:`write_batch`. The messages go to the file sorted by log time (stable:
+        equal times keep the order of ``parts``), so a file written batch by batch
+        from time-ordered batches is in log-time order across channels, as
+        ``mcap doctor --strict-message-order`` and streaming readers expect.
+        """
+        prepared = []
+        for topic, log_time_ns, publish_time_ns, payloads in parts:
+            cid = self._topic_channel.get(topic) or self.add_channel(topic)
+            log, pub = self._times(log_time_ns, publish_time_ns)
+            if log.shape[0] == 0:
+                continue
+            prepared.append((cid, log, pub, payloads))
+        if not prepared:
+            return
+        if len(prepared) == 1:
+            cid, log, pub, payloads = prepared[0]
+            self.write_batch(self._channels[cid].topic, log, pub, payloads)
+            return
+        self.open()
+        snapshot = self._snapshot()
+        try:
+            recs = []
+            for cid, log, pub, payloads in prepared:
+                recs.append(self._records(cid, self._channel_seq[cid], log, pub, payloads))
+            self._add_interleaved(prepared, recs)
+            for cid, log, _pub, _p in prepared:
+                self._channel_seq[cid] = (self._channel_seq[cid] + len(log)) & 0xFFFFFFFF
+        except BaseException:
+            self._restore(snapshot)
+            raise
+        if (
+            self.flush_interval_s is not None
+            and time.monotonic() - self._last_flush >= self.flush_interval_s
+        ):
+            self.flush()
+
+    def write_fields_multi(
+        self,
+        items: Sequence[tuple[str, Mapping[str, Any]]],
+        t_ns: Any,
+        units: Mapping[str, str] | None = None,
+        *,
+        log_time_ns: Any = None,
+        frame_id: str = rc.DEFAULT_FRAME_ID,
+        extras: Mapping[str, Mapping[str, Any]] | None = None,
+    ) -> None:
+        """:meth:`write_fields` for several topics of the same rows, in log-time order
+        across the topics (see :meth:`write_multi`)."""
+        t = np.asarray(t_ns, dtype=np.int64)
+        log = t if log_time_ns is None else log_time_ns
+        parts = []
+        for topic, fields in items:
+            if topic not in self._topic_channel:
+                self.add_channel(topic)
+            msgtype = self._msgtype(topic)
+            kw = dict((extras or {}).get(topic, {}))
+            rows = rc.encode(topic, t_ns, fields, units, frame_id=frame_id, msgtype=msgtype, **kw)
+            parts.append((topic, log, t, rows))
+        self.write_multi(parts)
+
+    def _times(self, log_time_ns: Any, publish_time_ns: Any) -> tuple[np.ndarray, np.ndarray]:
+        log = np.asarray(log_time_ns, dtype=np.int64).reshape(-1)
+        pub = log if publish_time_ns is None else np.asarray(publish_time_ns, dtype=np.int64)
+        pub = pub.reshape(-1)
+        if pub.shape[0] != log.shape[0]:
+            raise ValueError("log_time_ns and publish_time_ns differ in length")
+        if log.shape[0] and (log.min() < 0 or pub.min() < 0):
+            raise ValueError("MCAP times must be non-negative")
+        return log, pub
+
+    def _records(self, cid, seq0, log, pub, payloads) -> np.ndarray | list[bytes]:
+        """The message records of one channel: an (n, size) uint8 matrix when the
+        payloads have one size, else a list of bytes."""
+        n = log.shape[0]
+        mat = rc.as_payload_matrix(payloads)
+        if mat is not None:
+            if mat.shape[0] != n:
+                raise ValueError(f"{mat.shape[0]} payloads for {n} times")
+            size = mat.shape[1]
+            recs = np.empty(n, dtype=_record_dtype(size))
+            recs["op"] = Opcode.MESSAGE
+            recs["len"] = _MSG_HEADER - 9 + size
+            recs["channel"] = cid
+            recs["seq"] = (np.arange(n, dtype=np.int64) + seq0) & 0xFFFFFFFF
+            recs["log"] = log
+            recs["pub"] = pub
+            recs["data"] = mat
+            return recs.view(np.uint8).reshape(n, _MSG_HEADER + size)
+        if len(payloads) != n:
+            raise ValueError(f"{len(payloads)} payloads for {n} times")
+        pack = struct.Struct("<BQHIQQ").pack
+        out = []
+        for j in range(n):
+            data = bytes(payloads[j])
+            head = pack(
+                Opcode.MESSAGE,
+                _MSG_HEADER - 9 + len(data),
+                cid,
+                (seq0 + j) & 0xFFFFFFFF,
+                int(log[j]),
+                int(pub[j]),
+            )
+            out.append(head + data)
+        return out
+
+    def _add_interleaved(self, prepared: list, recs: list) -> None:
+        logs = [p[1] for p in prepared]
+        t_all = np.concatenate(logs)
+        part = np.concatenate([np.full(len(x), i, np.int64) for i, x in enumerate(logs)])
+        local = np.concatenate([np.arange(len(x), dtype=np.int64) for x in logs])
+        sizes_of = [
+            np.full(r.shape[0], r.shape[1], np.int64)
+            if isinstance(r, np.ndarray)
+            else np.fromiter(map(len, r), np.int64, len(r))
+            for r in recs
+        ]
+        order = np.argsort(t_all, kind="stable")
+        sizes = np.concatenate(sizes_of)[order]
+        ends = np.cumsum(sizes)
+        starts = ends - sizes
+        n = len(order)
+        pos = 0
+        while pos < n:
+            room = max(self.chunk_size - self._pending, 1)
+            base = int(starts[pos])
+            stop = max(int(np.searchsorted(ends, base + room, "right")), pos + 1)
+            sel = order[pos:stop]
+            off = starts[pos:stop] - base
+            buf = np.empty(int(ends[stop - 1]) - base, dtype=np.uint8)
+            sel_part = part[sel]
+            sel_local = local[sel]
+            entries = []
+            for i, (cid, log, _pub, _p) in enumerate(prepared):
+                m = sel_part == i
+                if not m.any():
+                    continue
+                li = sel_local[m]
+                oi = off[m]
+                r = recs[i]
+                if isinstance(r, np.ndarray):
+                    width = r.shape[1]
+                    buf[oi[:, None] + np.arange(width)] = r[li]
+                else:
+                    for o, j in zip(oi.tolist(), li.tolist(), strict=True):
+                        rec = r[j]
+                        buf[o : o + len(rec)] = np.frombuffer(rec, np.uint8)
+                entries.append((cid, log[li], oi.astype(np.uint64)))
+            self._add_records(buf.tobytes(), entries)
+            pos = stop
+            if self._pending >= self.chunk_size:
+                self._finish_chunk()
+                self._flush_stream()
+
     def _snapshot(self) -> tuple:
         return (
             self._chunks_closed,
@@ -478,16 +641,23 @@ class McapLogWriter:
         ) = snapshot
 
     def _add_block(self, cid: int, block: bytes, log: np.ndarray, offsets: np.ndarray) -> None:
-        lo, hi = int(log.min()), int(log.max())
+        self._add_records(block, [(cid, log, offsets)])
+
+    def _add_records(self, block: bytes, entries: list[tuple[int, np.ndarray, np.ndarray]]) -> None:
+        """Append ``block`` (message records) to the pending chunk; ``entries`` holds
+        each channel's log times and record offsets within the block."""
+        lo = min(int(log.min()) for _c, log, _o in entries)
+        hi = max(int(log.max()) for _c, log, _o in entries)
         if self._pending_msgs == 0:
             self._chunk_t_min, self._chunk_t_max = lo, hi
         else:
             self._chunk_t_min = min(self._chunk_t_min, lo)
             self._chunk_t_max = max(self._chunk_t_max, hi)
-        self._index.setdefault(cid, []).append((log, offsets + self._pending))
+        for cid, log, offsets in entries:
+            self._index.setdefault(cid, []).append((log, offsets + np.uint64(self._pending)))
+            self._pending_msgs += len(log)
         self._blocks.append(block)
         self._pending += len(block)
-        self._pending_msgs += len(log)
 
     def _add_fixed(self, cid, seq0, start, stop, log, pub, mat) -> None:
         k = stop - start

@@ -564,7 +564,9 @@ class BagWriter:
             ``"zstd"`` (default, zstd chunks) or ``None``; ROS 2 sqlite3: ``None``
             (default) or ``"zstd"`` (per message, rosbag2 ``compression_mode:
             message``).
-        version: ROS 2 bag metadata version (rosbags writes 8 or 9).
+        version: ROS 2 bag metadata version (8 or 9); default from ``distro``.
+        distro: ROS 2 distro to write for (``ros2_meta.metadata_version``): None (the
+            default) writes version 8, which Humble, Iron and Jazzy all read.
         chunk_size: ROS 1 only: uncompressed bytes per chunk (rosbags' default 1 MiB).
             A crash loses the open chunk, so a live recording may want it smaller.
         overwrite: replace an existing ``.bag`` file or ROS 2 bag folder (a folder is
@@ -578,7 +580,8 @@ class BagWriter:
         kind: BagKind | None = None,
         storage: Literal["sqlite3", "mcap"] = "sqlite3",
         compression: str | None = "default",
-        version: Literal[8, 9] = 9,
+        version: Literal[8, 9] | None = None,
+        distro: str | None = None,
         overwrite: bool = False,
         chunk_size: int = 1 << 20,
     ) -> None:
@@ -593,7 +596,9 @@ class BagWriter:
         if compression == "default":
             compression = "zstd" if (self.kind == "ros2" and storage == "mcap") else None
         self.compression = compression
-        self.version = version
+        from imupipe.formats.ros2_meta import metadata_version
+
+        self.version = metadata_version(distro) if version is None else version
         self.overwrite = overwrite
         self.chunk_size = int(chunk_size)
         if self.kind == "ros1":
@@ -698,8 +703,21 @@ class BagWriter:
 
     # ----------------------------------------------------------------- connections
 
-    def add_topic(self, topic: str, msgtype: str | None = None):
-        """Register ``topic`` (type from ``TOPICS`` by default); returns the connection."""
+    def add_topic(
+        self,
+        topic: str,
+        msgtype: str | None = None,
+        *,
+        msgdef: str | None = None,
+        digest: str | None = None,
+        qos: list | None = None,
+    ):
+        """Register ``topic`` (type from ``TOPICS`` by default); returns the connection.
+
+        ``msgdef``/``digest`` (ROS 1 md5sum, ROS 2 RIHS01) default to imupipe's
+        definition of the type; ``qos`` (ROS 2: rosbags ``Qos`` profiles) to
+        ``ros2_meta.default_qos()``.
+        """
         if topic in self._conns:
             conn = self._conns[topic]
             if msgtype is not None and msgtype != conn.msgtype:
@@ -711,11 +729,20 @@ class BagWriter:
             msgtype = rc.TOPICS[topic].msgtype
         self.open()
         assert self._writer is not None
-        text, digest = msgs.definition(msgtype, self.ros_version)
+        if msgdef is None:
+            msgdef, digest = msgs.definition(msgtype, self.ros_version)
         if isinstance(self._writer, Writer1):
-            conn = self._writer.add_connection(topic, msgtype, msgdef=text, md5sum=digest)
+            conn = self._writer.add_connection(topic, msgtype, msgdef=msgdef, md5sum=digest)
         else:
-            conn = self._writer.add_connection(topic, msgtype, msgdef=text, rihs01=digest)
+            from imupipe.formats.ros2_meta import default_qos
+
+            conn = self._writer.add_connection(
+                topic,
+                msgtype,
+                msgdef=msgdef,
+                rihs01=digest,
+                offered_qos_profiles=default_qos() if not qos else qos,
+            )
         self._conns[topic] = conn
         self._seq[topic] = 0
         return conn

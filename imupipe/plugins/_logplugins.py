@@ -92,6 +92,17 @@ class LogSink(Sink):
     def write(self, batch: Batch, input_id: str) -> None:
         assert self._w is not None and self.plan is not None
         fields, log_time = ls.encode_fields(batch, self.plan)
+        multi = getattr(self._w, "write_fields_multi", None)
+        if multi is not None:  # one log-time ordered stream across the topics (MCAP)
+            multi(
+                [(t, {n: fields[n] for n in names}) for t, names in self.plan.topics.items()],
+                batch.t_ns,
+                self.plan.units,
+                log_time_ns=log_time,
+                frame_id=self.params.frame_id,
+            )
+            self.rows += len(batch)
+            return
         for topic, names in self.plan.topics.items():
             self._w.write_fields(
                 topic,

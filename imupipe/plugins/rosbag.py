@@ -173,6 +173,11 @@ class RosbagSinkParams(ls.LogSinkParams):
         description="ROS 1: none, lz4 or bz2 chunks; ROS 2: none or zstd; default: none "
         "(zstd chunks for ROS 2 mcap storage)",
     )
+    ros2_distro: Literal["humble", "iron", "jazzy", "rolling"] | None = ParamField(
+        None,
+        description="ROS 2 distro the bag's metadata.yaml is written for (jazzy, rolling: "
+        "version 9); default: version 8, which Humble, Iron and Jazzy all read",
+    )
 
 
 class RosbagSink(LogSink):
@@ -216,6 +221,7 @@ class RosbagSink(LogSink):
             kind=self.kind,  # type: ignore[arg-type]
             storage=self.params.storage,
             compression=self.compression,
+            distro=self.params.ros2_distro,
             overwrite=True,
         )
         w.open()

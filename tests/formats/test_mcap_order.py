@@ -1,0 +1,80 @@
+"""MCAP output in log-time order across channels, right chunk times, the ROS 2 profile's
+channel metadata: checked with a re-implementation of ``mcap doctor``'s checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from imupipe.formats.mcap_write import McapLogWriter
+from imupipe.formats.ros2_meta import parse_qos
+from tests.cli.test_convert import imupipe
+from tests.formats.mcap_doctor import doctor
+from tests.plugins.test_mcap import RAW_CSV, physical_csv
+
+
+def _log_times(path) -> list[int]:
+    with path.open("rb") as f:
+        return [m.log_time for _s, _c, m in make_reader(f).iter_messages(log_time_order=False)]
+
+
+@pytest.mark.parametrize("chunk_size", [1 << 20, 700])
+def test_write_multi_interleaves_topics_in_log_time_order(tmp_path, chunk_size):
+    out = tmp_path / "multi.mcap"
+    rng = np.random.default_rng(1)
+    with McapLogWriter(out, chunk_size=chunk_size) as w:
+        w.add_channel("/a", "std_msgs/msg/String", schema=b"string data")
+        w.add_channel("/b", "std_msgs/msg/String", schema=b"string data")
+        for k in range(5):
+            ta = np.sort(rng.integers(0, 1000, 40)) + k * 1000
+            tb = np.sort(rng.integers(0, 1000, 25)) + k * 1000
+            a = np.zeros((40, 12), np.uint8)  # one size: the vectorised path
+            b = [bytes(rng.integers(0, 255, rng.integers(1, 30), dtype=np.uint8)) for _ in tb]
+            w.write_multi([("/a", ta, None, a), ("/b", tb, None, b)])
+    times = _log_times(out)
+    assert len(times) == 5 * 65
+    assert times == sorted(times)
+    assert doctor(out) == []
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary.statistics.channel_message_counts == {1: 200, 2: 125}
+        # sequences per channel run on, payloads arrive intact
+        seqs: dict[int, list[int]] = {}
+        for _s, ch, m in reader.iter_messages():
+            seqs.setdefault(ch.id, []).append(m.sequence)
+        assert seqs[1] == list(range(200)) and seqs[2] == list(range(125))
+    if chunk_size == 700:
+        assert len(summary.chunk_indexes) > 5
+
+
+@pytest.mark.parametrize("src", ["raw", "physical"])
+def test_imupipe_mcap_passes_doctor_strict_message_order(tmp_path, src):
+    inp = RAW_CSV if src == "raw" else physical_csv(tmp_path / "phys.csv", 3000)
+    out = tmp_path / "out.mcap"
+    r = imupipe("convert", inp, out)
+    assert r.exit_code == 0, r.stderr
+    assert doctor(out) == []
+    times = _log_times(out)
+    assert times == sorted(times)
+    with out.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    if src == "physical":
+        assert len(summary.channels) >= 2  # several topics, interleaved
+    for ch in summary.channels.values():
+        qos = parse_qos(ch.metadata["offered_qos_profiles"])
+        assert len(qos) == 1 and qos[0].reliability.name == "RELIABLE"
+
+
+def test_doctor_sees_per_topic_blocks(tmp_path):
+    """The checker finds what the old writer did: one topic's block after another's."""
+    out = tmp_path / "blocks.mcap"
+    with McapLogWriter(out) as w:
+        w.add_channel("/a", "std_msgs/msg/String", schema=b"string data")
+        w.add_channel("/b", "std_msgs/msg/String", schema=b"string data")
+        t = np.arange(10, dtype=np.int64)
+        w.write_batch("/a", t, None, np.zeros((10, 4), np.uint8))
+        w.write_batch("/b", t, None, np.zeros((10, 4), np.uint8))
+    errors = doctor(out)
+    assert len(errors) == 9 and "is less than the latest log time 9" in errors[0]
