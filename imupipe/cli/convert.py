@@ -21,6 +21,8 @@ from imupipe.pipeline.progress import Progress
 from imupipe.pipeline.yamlpos import NOWHERE
 
 FORMATS = ("csv", "mcap", "bag", "ros2")
+LOG_FORMATS = ("mcap", "bag", "ros2")  # copied topic by topic (imupipe.formats.log_copy)
+ROS2_DISTROS = ("humble", "iron", "jazzy", "rolling")
 _SOURCE = {"csv": "csv", "mcap": "mcap", "bag": "rosbag", "ros2": "rosbag"}
 _SINK = {"csv": "csv", "mcap": "mcap", "bag": "rosbag", "ros2": "rosbag"}
 _SUFFIX = {".csv": "csv", ".mcap": "mcap", ".bag": "bag", ".db3": "ros2"}
@@ -150,10 +152,16 @@ def build_convert_graph(
     end: int | float | None = None,
     fields: list[str] | None = None,
     storage: str | None = None,
+    source_params: dict | None = None,
+    ros2_distro: str | None = None,
 ) -> GraphSpec:
     spec = GraphSpec(file="imupipe convert", base_dir=Path.cwd())
     spec.nodes["input"] = NodeSpec(
-        "input", "source", NOWHERE, plugin=_SOURCE[src_fmt], params={"path": str(src)}
+        "input",
+        "source",
+        NOWHERE,
+        plugin=_SOURCE[src_fmt],
+        params={"path": str(src), **(source_params or {})},
     )
     upstream = "input"
     if start is not None or end is not None:
@@ -169,6 +177,8 @@ def build_convert_graph(
         sink_params["format"] = dst_fmt
         if storage is not None:
             sink_params["storage"] = storage
+        if ros2_distro is not None and dst_fmt == "ros2":
+            sink_params["ros2_distro"] = ros2_distro
     elif storage is not None:
         raise ConfigError("--storage applies to ROS 2 bag output (--to ros2) only")
     spec.nodes["output"] = NodeSpec(
@@ -207,6 +217,38 @@ def convert(
     storage: Annotated[
         str | None, typer.Option(help="ROS 2 bag storage: sqlite3 (default) or mcap")
     ] = None,
+    topics: Annotated[
+        str | None,
+        typer.Option(help="bag/ros2/mcap -> bag/ros2/mcap: topics to copy, comma-separated globs"),
+    ] = None,
+    exclude_topics: Annotated[
+        str | None,
+        typer.Option(help="topics not to copy, comma-separated globs (e.g. '/camera/*')"),
+    ] = None,
+    ros2_distro: Annotated[
+        str | None,
+        typer.Option(
+            help="ROS 2 output for humble, iron, jazzy or rolling (jazzy, rolling: metadata "
+            "version 9); default: version 8, which Humble, Iron and Jazzy all read"
+        ),
+    ] = None,
+    imu_topic: Annotated[
+        str | None, typer.Option(help="the IMU topic a CSV output is made of (sensor_msgs/Imu)")
+    ] = None,
+    time: Annotated[
+        str | None,
+        typer.Option(
+            help="which time becomes t_ns when reading a log into a CSV: header (the header "
+            "stamp, default) or log (the receive time)"
+        ),
+    ] = None,
+    strict: Annotated[
+        bool,
+        typer.Option(
+            help="any loss (a topic left out, unusable stamps) is an error: exit 1, nothing "
+            "written"
+        ),
+    ] = False,
     batch_size: Annotated[int, typer.Option(min=1, help="samples per batch")] = DEFAULT_BATCH_SIZE,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no summary on stderr")] = False,
 ) -> None:
@@ -216,6 +258,9 @@ def convert(
     content; --from/--to override. --start/--end keep start <= t < end: seconds from the
     first sample, or absolute t_ns (integers >= 1e15).
 
+    Between bag, ros2 and mcap every topic is copied (names, types, definitions, log
+    times, content; see docs/formats.md); --fields selects the IMU stream path instead.
+
     Example: imupipe convert flight.csv flight.mcap --start 10 --end 70 --fields accel,gyro
     """
 
@@ -224,10 +269,30 @@ def convert(
         dst_fmt = _check_format(to, "--to") or output_format(dst)
         if storage is not None and storage not in ("sqlite3", "mcap"):
             raise ConfigError(f"--storage {storage!r}: use sqlite3 or mcap")
+        if ros2_distro is not None and ros2_distro not in ROS2_DISTROS:
+            raise ConfigError(f"--ros2-distro {ros2_distro!r}: use {', '.join(ROS2_DISTROS)}")
+        if time is not None and time not in ("header", "log"):
+            raise ConfigError(f"--time {time!r}: use header or log")
         if src_fmt != "ros2" and not src.exists():
             raise ConfigError(f"no such file: {src}")
         check_not_input(src, dst)
+        if src_fmt in LOG_FORMATS and dst_fmt in LOG_FORMATS and fields is None:
+            from imupipe.cli._convert_logs import run_copy
+
+            run_copy(
+                src, src_fmt, dst, dst_fmt,
+                topics=topics, exclude=exclude_topics, start=start, end=end,
+                storage=storage, ros2_distro=ros2_distro, strict=strict, quiet=quiet,
+            )  # fmt: skip
+            return
+        if topics is not None or exclude_topics is not None:
+            raise ConfigError(
+                "--topics/--exclude-topics apply between bag, ros2 and mcap (without --fields)"
+            )
+        from imupipe.cli._convert_logs import stream_params
+
         _probe(src_fmt, src)
+        source_params = stream_params(src_fmt, imu_topic, time, strict)
         spec = build_convert_graph(
             src,
             src_fmt,
@@ -237,11 +302,17 @@ def convert(
             end=_number(end, "--end"),
             fields=_parse_fields(fields),
             storage=storage,
+            source_params=source_params,
+            ros2_distro=ros2_distro,
         )
         try:
             built = build_graph(spec)
         except GraphError as exc:
             raise ConfigError("; ".join(d.message for d in exc.diagnostics)) from None
+        if src_fmt in LOG_FORMATS:
+            from imupipe.cli._convert_logs import report_left_out
+
+            report_left_out(built.sources()["input"], dst_fmt, strict)
         total = None if start or end else built.sources()["input"].total_hint()
         report = run_graph(
             built, batch_size=batch_size, progress=Progress(total), discard_on_error=True

@@ -275,6 +275,15 @@ class LogSourceParams(Params):
         description="emit the log (receive) time as field t_host_ns; default: when the "
         "stream had t_host_ns when it was written",
     )
+    time: Literal["header", "log"] = ParamField(
+        "header",
+        description="which time becomes t_ns: 'header' (the header stamp) or 'log' (the "
+        "log / receive time). Header stamps that are all 0, constant or running backwards "
+        "fall back to the log time, with a warning naming the topic",
+    )
+    strict_stamps: bool = ParamField(
+        False, description="unusable header stamps are an error instead of a fallback"
+    )
 
 
 class LogSinkParams(Params):
@@ -496,6 +505,26 @@ def plan_read(inv: LogInventory, p: LogSourceParams) -> ReadPlan:
     return ReadPlan(topics, schema, bool(log_time))
 
 
+def stamp_problem(t: np.ndarray) -> str | None:
+    """What is wrong with a topic's first header stamps (None: they look like a clock).
+
+    All zero (simulated or hard-coded publishers), constant (a stamp set once), or
+    running backwards (more steps back than forward)."""
+    t = np.asarray(t, np.int64)
+    if not len(t):
+        return None
+    if not t.any():
+        return f"are all 0 ({len(t)} messages)"
+    if len(t) >= 3 and (t == t[0]).all():
+        return f"are all the same ({int(t[0])} ns, {len(t)} messages)"
+    if len(t) >= 3:
+        d = np.diff(t)
+        back, fwd = int((d < 0).sum()), int((d > 0).sum())
+        if back > fwd:
+            return f"run backwards ({back} of {len(d)} steps go back)"
+    return None
+
+
 @dataclass
 class _Part:
     """Messages of one topic, sorted by stamp: stamps, log times, columns, presence."""
@@ -576,8 +605,13 @@ class StreamMerger:
         reorder_window_s: float = 1.0,
         logger: logging.Logger | None = None,
         max_queue: int = MAX_QUEUE,
+        time: str = "header",
+        strict_stamps: bool = False,
     ):
         self.plan = plan
+        self.time = time  # "header" or "log": what becomes t_ns
+        self.strict_stamps = strict_stamps
+        self._stamps_checked: set[str] = set()
         self.batch_size = batch_size
         self.join = join
         self.max_age = None if max_age_s is None else round(max_age_s * 1e9)
@@ -638,6 +672,13 @@ class StreamMerger:
             datas.clear()
             blocks.clear()
             self.messages[topic] += len(part)
+            if self.time == "header" and topic not in self._stamps_checked and len(part):
+                self._stamps_checked.add(topic)
+                problem = stamp_problem(part.t)
+                if problem is not None:
+                    self._fall_back_to_log_time(topic, problem)
+            if self.time == "log":
+                part = _Part(part.log, part.log, part.cols, part.ok)
             if self._released != _NEG:
                 fresh = part.t > self._released
                 if not fresh.all():
@@ -655,6 +696,22 @@ class StreamMerger:
                 part = part.take(np.argsort(part.t, kind="stable"))
             self._queue[topic] = part
         self._n_raw = 0
+
+    def _fall_back_to_log_time(self, topic: str, problem: str) -> None:
+        """Every topic of the stream takes the log time as t_ns from now on (one clock
+        for the join); what is queued already is re-keyed."""
+        text = f"{topic}: the header stamps {problem}"
+        if self.strict_stamps:
+            raise DataError(f"{text} (strict: not falling back to the log time)")
+        self.log.warning("%s; t_ns is the log (receive) time instead", text)
+        self.time = "log"
+        for name, q in self._queue.items():
+            if q is not None and len(q):
+                q = _Part(q.log, q.log, q.cols, q.ok)
+                if not _sorted(q.t):
+                    q = q.take(np.argsort(q.t, kind="stable"))
+                self._queue[name] = q
+                self._max_seen[name] = int(q.t.max())
 
     def _decode(self, tr: TopicRead, times: list[int], datas: list[bytes]) -> _Part:
         dec = rc.decode_msgtype(

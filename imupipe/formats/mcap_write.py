@@ -306,6 +306,7 @@ class McapLogWriter:
         msgtype: str | None = None,
         *,
         schema: bytes | None = None,
+        schema_encoding: str = "ros2msg",
         message_encoding: str = "cdr",
         metadata: Mapping[str, str] | None = None,
     ) -> int:
@@ -323,9 +324,11 @@ class McapLogWriter:
             if topic not in rc.TOPICS:
                 raise KeyError(f"topic {topic!r} is not an imupipe topic; give its msgtype")
             msgtype = rc.TOPICS[topic].msgtype
-        sid = self.add_schema(msgtype, ros2_schema(msgtype) if schema is None else schema)
+        data = ros2_schema(msgtype) if schema is None else schema
+        sid = self.add_schema(msgtype, data, schema_encoding)
         meta = dict(metadata or {})
-        if self.profile == "ros2" and "offered_qos_profiles" not in meta:
+        ros2 = self.profile == "ros2" and message_encoding == "cdr"
+        if ros2 and "offered_qos_profiles" not in meta:
             # the ROS 2 profile's channel metadata (what rosbag2's mcap storage writes)
             from imupipe.formats.ros2_meta import qos_yaml
 

@@ -741,7 +741,7 @@ class BagWriter:
                 msgtype,
                 msgdef=msgdef,
                 rihs01=digest,
-                offered_qos_profiles=default_qos() if not qos else qos,
+                offered_qos_profiles=qos or default_qos(),
             )
         self._conns[topic] = conn
         self._seq[topic] = 0

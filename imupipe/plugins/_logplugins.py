@@ -55,6 +55,8 @@ class LogSource(Source):
             max_age_s=p.max_age,
             reorder_window_s=p.reorder_window,
             logger=self.ctx.log,
+            time=p.time,
+            strict_stamps=p.strict_stamps,
         )
         return self._merger
 
