@@ -242,6 +242,13 @@ def convert(
             "stamp, default) or log (the receive time)"
         ),
     ] = None,
+    columns: Annotated[
+        str | None,
+        typer.Option(
+            help="foreign CSV input: a column map YAML (time:, columns:) or a named layout "
+            "(mavlogdump-imu, ulog2csv-sensor_combined)"
+        ),
+    ] = None,
     strict: Annotated[
         bool,
         typer.Option(
@@ -293,6 +300,12 @@ def convert(
 
         _probe(src_fmt, src)
         source_params = stream_params(src_fmt, imu_topic, time, strict)
+        if columns is not None:
+            if src_fmt != "csv":
+                raise ConfigError("--columns applies to CSV input")
+            from imupipe.formats.csv_layouts import load_column_map
+
+            source_params.update(load_column_map(columns))
         spec = build_convert_graph(
             src,
             src_fmt,

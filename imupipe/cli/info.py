@@ -92,12 +92,21 @@ def summarize_bag(path: Path) -> dict[str, Any]:
     return out
 
 
-def summarize_csv(path: Path) -> dict[str, Any]:
-    """The :func:`summarize_mcap` shape for a CSV file: one entry per field."""
+def summarize_csv(path: Path, column_map: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The :func:`summarize_mcap` shape for a CSV file: one entry per field
+    (``column_map``: the csv source's ``time``/``columns`` for a foreign CSV)."""
+    from pydantic import ValidationError
+
     from imupipe.pipeline.plugin import NodeContext
     from imupipe.plugins.csvfile import CsvSource, CsvSourceParams
 
-    src = CsvSource(CsvSourceParams.model_validate({"path": path}), NodeContext("info"))
+    try:
+        params = CsvSourceParams.model_validate({"path": path, **(column_map or {})})
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        raise ConfigError(f"--columns: {where}: {first['msg']}") from None
+    src = CsvSource(params, NodeContext("info"))
     try:
         schema = src.schema()
         all_t: list[np.ndarray] = []
@@ -202,7 +211,7 @@ def format_other_text(s: dict[str, Any], *, max_gaps_per_topic: int = 10) -> str
     return "\n".join(out) + "\n"
 
 
-def summarize(path: Path, fmt: str) -> dict[str, Any]:
+def summarize(path: Path, fmt: str, column_map: dict[str, Any] | None = None) -> dict[str, Any]:
     if fmt == "mcap":
         if path.is_dir():
             raise ConfigError(f"{path} is a folder, not an MCAP file")
@@ -212,7 +221,7 @@ def summarize(path: Path, fmt: str) -> dict[str, Any]:
             raise DataError(str(exc)) from None
     if fmt in ("bag", "ros2"):
         return summarize_bag(path)
-    return summarize_csv(path)
+    return summarize_csv(path, column_map)
 
 
 def info(
@@ -222,6 +231,13 @@ def info(
     json_: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
     from_: Annotated[
         str | None, typer.Option("--from", help=f"the format: {', '.join(FORMATS)}")
+    ] = None,
+    columns: Annotated[
+        str | None,
+        typer.Option(
+            help="foreign CSV: a column map YAML (time:, columns:) or a named layout "
+            "(mavlogdump-imu, ulog2csv-sensor_combined)"
+        ),
     ] = None,
 ) -> None:
     """Show what a log holds: topics (or CSV fields), counts, rates, time span, gaps.
@@ -234,7 +250,14 @@ def info(
 
     def go() -> None:
         fmt = _check_format(from_, "--from") or detect_format(log)
-        s = summarize(log, fmt)
+        column_map = None
+        if columns is not None:
+            if fmt != "csv":
+                raise ConfigError("--columns applies to CSV files")
+            from imupipe.formats.csv_layouts import load_column_map
+
+            column_map = load_column_map(columns)
+        s = summarize(log, fmt, column_map)
         if json_:
             typer.echo(json.dumps(s, indent=2))
         elif fmt == "mcap":

@@ -125,6 +125,11 @@ def layout_from_header(
     return CsvLayout(tuple(header), 0, tuple(fields))
 
 
+#: dtype of a foreign CSV's time column: kept as text, so that its digits are scaled
+#: exactly (``imupipe.formats.time_text``) instead of going through a float64
+TIME_TEXT = np.dtype("U64")
+
+
 def sniff_dtypes(rows: Sequence[Sequence[str]], width: int) -> list[np.dtype]:
     """int64 for columns whose first non-empty cells are all integers, else float64."""
     dtypes: list[np.dtype | None] = [None] * width
@@ -240,6 +245,8 @@ class ChunkParser:
                 try:
                     if self.dtypes[j] == INT:
                         values[j][i] = int(cell)
+                    elif self.dtypes[j].kind == "U":  # TIME_TEXT: converted by the caller
+                        values[j][i] = cell
                     else:
                         values[j][i] = float(cell)
                 except (ValueError, OverflowError):

@@ -17,6 +17,7 @@ from pydantic import Field as ParamField
 from imupipe.algorithm.dcm import auto_backend
 from imupipe.errors import DataError, SchemaMismatch
 from imupipe.formats.csv_codec import (
+    TIME_TEXT,
     ChunkParser,
     CsvLayout,
     FieldColumns,
@@ -31,6 +32,7 @@ from imupipe.formats.csv_codec import (
     read_header,
     sniff_dtypes,
 )
+from imupipe.formats.time_text import parse_times
 from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import ParamError
@@ -47,7 +49,11 @@ class ColumnMap(Params):
 
 class TimeColumn(Params):
     column: str = ParamField(description="header name of the time column")
-    unit: Literal["s", "ms", "us", "ns"] = ParamField("s", description="unit of the time column")
+    unit: Literal["s", "ms", "us", "ns"] = ParamField(
+        "s",
+        description="unit of the time column (decimal digits are scaled exactly; ISO 8601 "
+        "date-times are read whatever the unit)",
+    )
 
 
 class CsvSourceParams(Params):
@@ -148,8 +154,8 @@ class CsvSource(Source):
         header, sample = read_header(self.path, self.params.delimiter)
         width = len(header)
         dtypes = sniff_dtypes(sample, width)
-        if self.params.time is not None and self._time_scale != 1:
-            dtypes[layout.time_column] = FLOAT
+        if self.params.time is not None:
+            dtypes[layout.time_column] = TIME_TEXT  # digits scaled exactly, ISO 8601 too
         for fc in layout.fields:
             for c in fc.columns:
                 dtypes[c] = fc.field.dtype
@@ -257,7 +263,9 @@ class CsvSource(Source):
         if present is not None and not present[:, layout.time_column].all():
             bad = int(np.flatnonzero(~present[:, layout.time_column])[0])
             raise DataError(f"{self.path}:{first_line + bad}: the time cell is empty")
-        if self._time_scale != 1:
+        if self.params.time is not None:
+            t_ns = parse_times(np.asarray(t), self.params.time.unit, str(self.path), first_line)
+        elif self._time_scale != 1:
             t_ns = np.rint(np.asarray(t, np.float64) * self._time_scale).astype(np.int64)
         else:
             t_ns = np.asarray(t, np.int64)

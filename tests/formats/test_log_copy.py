@@ -117,7 +117,9 @@ def test_topic_globs_and_time_window_apply_to_every_topic(tmp_path):
     bag = DATA / "bags" / "rl_test1.bag"
     src = read_all(bag)
     out = tmp_path / "sel.bag"
-    r = imupipe("convert", bag, out, "--exclude-topics", "/fix,/husky*", "--start", "10", "--end", "20")
+    r = imupipe(
+        "convert", bag, out, "--exclude-topics", "/fix,/husky*", "--start", "10", "--end", "20"
+    )
     assert r.exit_code == 0, r.stderr
     assert "not copied" in r.stderr and "/fix" in r.stderr
     got = read_all(out)
@@ -147,7 +149,9 @@ def test_no_topic_selected_is_an_error_and_writes_nothing(tmp_path):
 @pytest.mark.parametrize("distro", ["jazzy", "rolling"])
 def test_ros2_distro_version_9_is_what_humble_cannot_read(tmp_path, distro):
     out = tmp_path / "v9"
-    r = imupipe("convert", DATA / "bags" / "rl_test2.bag", out, "--to", "ros2", "--ros2-distro", distro)
+    r = imupipe(
+        "convert", DATA / "bags" / "rl_test2.bag", out, "--to", "ros2", "--ros2-distro", distro
+    )
     assert r.exit_code == 0, r.stderr
     assert "version: 9" in (out / "metadata.yaml").read_text()
     assert read_metadata(out, "jazzy") == [] and read_metadata(out, "rolling") == []
@@ -159,7 +163,15 @@ def test_ros2_distro_version_9_is_what_humble_cannot_read(tmp_path, distro):
 @pytest.mark.parametrize("distro", ["humble", "iron"])
 def test_ros2_distro_humble_iron_write_version_8(tmp_path, distro):
     out = tmp_path / "v8"
-    r = imupipe("convert", DATA / "bags" / "sparkfun_razor.bag", out, "--to", "ros2", "--ros2-distro", distro)
+    r = imupipe(
+        "convert",
+        DATA / "bags" / "sparkfun_razor.bag",
+        out,
+        "--to",
+        "ros2",
+        "--ros2-distro",
+        distro,
+    )
     assert r.exit_code == 0, r.stderr
     assert "version: 8" in (out / "metadata.yaml").read_text()
     for d in ("humble", "iron", "jazzy"):
