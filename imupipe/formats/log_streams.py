@@ -291,7 +291,17 @@ class LogSinkParams(Params):
     fields: list[str] | None = ParamField(
         None, description="fields to write, in this order (default: every field that fits)"
     )
-    frame_id: str = ParamField(rc.DEFAULT_FRAME_ID, description="header.frame_id")
+    frame_id: str | None = ParamField(
+        None,
+        description="header.frame_id; default: the frame_id of the input's messages (a log "
+        "source records it per message type), else imu_link",
+    )
+    covariances: dict[str, list[float] | float] = ParamField(
+        default_factory=dict,
+        description="covariance fields to write, e.g. {linear_acceleration_covariance: [9 "
+        "values], variance: 0.01}; default: those of the input's messages, else 0 "
+        "(unknown) and -1 where a field is not provided",
+    )
 
 
 # ------------------------------------------------------------------------ reading
@@ -420,6 +430,56 @@ def _absent(t: LogTopic, name: str, dec: rc.Decoded) -> bool:
     if t.msgtype == ATT and name in ("angles", "angles2"):
         return bool(np.isnan(v).all() and not np.isnan(dec.fields["dcm"]).all())
     return False
+
+
+#: Schema metadata key: per message type (Imu, MagneticField, Temperature), the
+#: frame_id and covariances of the source's first message (what a log sink writes back)
+META_MESSAGES = "ros_messages"
+
+
+def message_extras(inv: LogInventory, plan: ReadPlan) -> dict[str, dict[str, Any]]:
+    """``{msgtype: {"topic", "frame_id", covariance fields}}`` from the first message of
+    each Imu / MagneticField / Temperature topic read (files imupipe did not write; an
+    imupipe file's own frame_id and covariances are its sink's)."""
+    out: dict[str, dict[str, Any]] = {}
+    for tr in plan.topics:
+        if tr.msgtype not in rc.COVARIANCES or tr.msgtype in out:
+            continue
+        t = inv.topics.get(tr.topic)
+        if t is None or not t.sample:
+            continue
+        try:
+            msg = _deserialize(t.sample[0], tr.msgtype, tr.ros_version)
+        except Exception:  # a broken first message: nothing to carry over
+            continue
+        info: dict[str, Any] = {"topic": tr.topic, "frame_id": str(msg.header.frame_id)}
+        for name in rc.COVARIANCES[tr.msgtype]:
+            v = getattr(msg, name)
+            info[name] = float(v) if np.ndim(v) == 0 else [float(x) for x in np.ravel(v)]
+        out[tr.msgtype] = info
+    return out
+
+
+def _deserialize(data: bytes, msgtype: str, ros_version: int) -> Any:
+    from rosbags.typesys import Stores, get_typestore
+
+    if ros_version == 1:
+        return get_typestore(Stores.ROS1_NOETIC).deserialize_ros1(data, msgtype)
+    return get_typestore(Stores.ROS2_HUMBLE).deserialize_cdr(data, msgtype)
+
+
+def sink_extras(schema: Schema, params: LogSinkParams) -> dict[str, dict[str, Any]]:
+    """Per message type, the ``frame_id`` and ``covariances`` a log sink encodes with:
+    its parameters first, then the input's metadata (:data:`META_MESSAGES`)."""
+    recorded = schema.metadata.get(META_MESSAGES) or {}
+    out: dict[str, dict[str, Any]] = {}
+    for msgtype, names in rc.COVARIANCES.items():
+        rec = recorded.get(msgtype, {})
+        cov = {n: rec[n] for n in names if n in rec}
+        cov.update({n: v for n, v in params.covariances.items() if n in names})
+        frame = params.frame_id or rec.get("frame_id") or rc.DEFAULT_FRAME_ID
+        out[msgtype] = {"frame_id": frame, "covariances": cov or None}
+    return out
 
 
 def plan_read(inv: LogInventory, p: LogSourceParams) -> ReadPlan:

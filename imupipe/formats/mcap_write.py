@@ -388,6 +388,7 @@ class McapLogWriter:
         *,
         log_time_ns: Any = None,
         frame_id: str = rc.DEFAULT_FRAME_ID,
+        covariances: Mapping[str, Any] | None = None,
     ) -> None:
         """Encode imupipe fields for ``topic`` (``ros_codec.encode``) and write them.
 
@@ -395,7 +396,15 @@ class McapLogWriter:
         (default ``t_ns``).
         """
         msgtype = self._msgtype(topic)
-        rows = rc.encode(topic, t_ns, fields, units, frame_id=frame_id, msgtype=msgtype)
+        rows = rc.encode(
+            topic,
+            t_ns,
+            fields,
+            units,
+            frame_id=frame_id,
+            msgtype=msgtype,
+            covariances=covariances,
+        )
         t = np.asarray(t_ns, dtype=np.int64)
         self.write_batch(topic, t if log_time_ns is None else log_time_ns, t, rows)
 
@@ -512,7 +521,8 @@ class McapLogWriter:
         extras: Mapping[str, Mapping[str, Any]] | None = None,
     ) -> None:
         """:meth:`write_fields` for several topics of the same rows, in log-time order
-        across the topics (see :meth:`write_multi`)."""
+        across the topics (see :meth:`write_multi`). ``extras``: per topic, keyword
+        arguments of ``ros_codec.encode`` (``frame_id``, ``covariances``)."""
         t = np.asarray(t_ns, dtype=np.int64)
         log = t if log_time_ns is None else log_time_ns
         parts = []
@@ -520,8 +530,8 @@ class McapLogWriter:
             if topic not in self._topic_channel:
                 self.add_channel(topic)
             msgtype = self._msgtype(topic)
-            kw = dict((extras or {}).get(topic, {}))
-            rows = rc.encode(topic, t_ns, fields, units, frame_id=frame_id, msgtype=msgtype, **kw)
+            kw = {"frame_id": frame_id, **(extras or {}).get(topic, {})}
+            rows = rc.encode(topic, t_ns, fields, units, msgtype=msgtype, **kw)
             parts.append((topic, log, t, rows))
         self.write_multi(parts)
 

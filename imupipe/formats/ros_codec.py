@@ -719,6 +719,7 @@ def encode(
     ros_version: int = 2,
     seq0: int = 0,
     msgtype: str | None = None,
+    covariances: Mapping[str, Any] | None = None,
 ) -> np.ndarray:
     """Encode a batch for ``topic`` (see :data:`TOPICS`); returns the structured rows.
 
@@ -733,8 +734,27 @@ def encode(
     if spec.topic == "/imu/data_raw":
         use.pop("dcm", None)
     return encode_msgtype(
-        spec.msgtype, t_ns, use, units, frame_id=frame_id, ros_version=ros_version, seq0=seq0
+        spec.msgtype,
+        t_ns,
+        use,
+        units,
+        frame_id=frame_id,
+        ros_version=ros_version,
+        seq0=seq0,
+        covariances=covariances,
     )
+
+
+#: covariance fields ``encode`` takes (``covariances=``), per message type
+COVARIANCES = {
+    IMU: (
+        "orientation_covariance",
+        "angular_velocity_covariance",
+        "linear_acceleration_covariance",
+    ),
+    MAG: ("magnetic_field_covariance",),
+    TEMP: ("variance",),
+}
 
 
 def encode_msgtype(
@@ -746,13 +766,21 @@ def encode_msgtype(
     frame_id: str = DEFAULT_FRAME_ID,
     ros_version: int = 2,
     seq0: int = 0,
+    covariances: Mapping[str, Any] | None = None,
 ) -> np.ndarray:
-    """Encode imupipe ``fields`` as ``msgtype`` messages (all fields it can carry)."""
+    """Encode imupipe ``fields`` as ``msgtype`` messages (all fields it can carry).
+
+    ``covariances``: values for the type's covariance fields (:data:`COVARIANCES`), e.g.
+    from the source's messages; a value that is not provided (``-1`` first entry) is
+    still marked so where the field has no data."""
     units = units or {}
     t_ns = np.asarray(t_ns)
     n = t_ns.shape[0]
     lay = layout(msgtype, ros_version, frame_id)
     arr = _new(lay, n, t_ns, seq0)
+    for name, value in (covariances or {}).items():
+        if name in COVARIANCES.get(msgtype, ()):
+            arr[name] = np.asarray(value, np.float64).reshape(arr[name].shape[1:])
     if msgtype == IMU:
         for name, col in (("accel", "linear_acceleration"), ("gyro", "angular_velocity")):
             v = _phys(fields, units, name, n)
@@ -760,12 +788,16 @@ def encode_msgtype(
                 arr[col + "_covariance"][:, 0] = -1.0
             else:
                 arr[col] = v
+                cov = arr[col + "_covariance"]
+                cov[cov[:, 0] == -1.0] = 0.0  # a given "not provided" does not apply here
         if "dcm" in fields:
             q = dcm_nwu_to_quat_enu(_vec(fields, "dcm", n, (3, 3)))
             bad = ~np.isfinite(q).all(axis=1)
             q[bad] = 0.0
             arr["orientation"] = q
-            arr["orientation_covariance"][bad, 0] = -1.0
+            cov = arr["orientation_covariance"]
+            cov[cov[:, 0] == -1.0] = 0.0
+            cov[bad, 0] = -1.0
         else:
             arr["orientation_covariance"][:, 0] = -1.0
     elif msgtype == MAG:

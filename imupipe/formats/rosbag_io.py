@@ -772,6 +772,7 @@ class BagWriter:
         *,
         log_time_ns: Any = None,
         frame_id: str = rc.DEFAULT_FRAME_ID,
+        covariances: Mapping[str, Any] | None = None,
     ) -> None:
         """Encode imupipe fields for ``topic`` (header stamp ``t_ns``) and write them.
 
@@ -788,5 +789,6 @@ class BagWriter:
             ros_version=self.ros_version,
             seq0=self._seq[topic],
             msgtype=conn.msgtype,
+            covariances=covariances,
         )
         self.write_batch(topic, t_ns if log_time_ns is None else log_time_ns, rows)

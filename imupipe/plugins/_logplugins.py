@@ -35,7 +35,11 @@ class LogSource(Source):
     def _plan(self) -> ls.ReadPlan:
         if self.plan is None:
             self.inventory = self.read_inventory()
-            self.plan = ls.plan_read(self.inventory, self.params)
+            plan = ls.plan_read(self.inventory, self.params)
+            extras = ls.message_extras(self.inventory, plan)
+            if extras:  # frame_id and covariances, for a log sink downstream
+                plan.schema = plan.schema.with_metadata(**{ls.META_MESSAGES: extras})
+            self.plan = plan
         return self.plan
 
     def schema(self) -> Schema:
@@ -81,6 +85,13 @@ class LogSink(Sink):
         (schema,) = schemas.values()
         self.plan = ls.plan_write(schema, self.params.fields, self.ctx.log)
         self.schemas = dict(schemas)
+        for name in self.params.covariances:
+            if not any(name in names for names in ls.rc.COVARIANCES.values()):
+                from imupipe.pipeline.build import ParamError
+
+                known = ", ".join(n for ns in ls.rc.COVARIANCES.values() for n in ns)
+                raise ParamError("covariances", f"covariances: {name!r} is not one of {known}")
+        self.extras = ls.sink_extras(schema, self.params)
 
     @abstractmethod
     def open_writer(self, plan: ls.WritePlan) -> Any:
@@ -94,6 +105,7 @@ class LogSink(Sink):
     def write(self, batch: Batch, input_id: str) -> None:
         assert self._w is not None and self.plan is not None
         fields, log_time = ls.encode_fields(batch, self.plan)
+        extras = {t: self._extras(t) for t in self.plan.topics}
         multi = getattr(self._w, "write_fields_multi", None)
         if multi is not None:  # one log-time ordered stream across the topics (MCAP)
             multi(
@@ -101,7 +113,7 @@ class LogSink(Sink):
                 batch.t_ns,
                 self.plan.units,
                 log_time_ns=log_time,
-                frame_id=self.params.frame_id,
+                extras=extras,
             )
             self.rows += len(batch)
             return
@@ -112,9 +124,17 @@ class LogSink(Sink):
                 {n: fields[n] for n in names},
                 self.plan.units,
                 log_time_ns=log_time,
-                frame_id=self.params.frame_id,
+                **extras[topic],
             )
         self.rows += len(batch)
+
+    def _extras(self, topic: str) -> dict[str, Any]:
+        """frame_id and covariances for ``topic`` (by its message type)."""
+        msgtype = ls.rc.TOPICS[topic].msgtype if topic in ls.rc.TOPICS else None
+        got = self.extras.get(msgtype)
+        if got is None:
+            return {"frame_id": self.params.frame_id or ls.rc.DEFAULT_FRAME_ID}
+        return dict(got)
 
     def close(self) -> None:
         if self._w is not None:
