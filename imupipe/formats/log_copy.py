@@ -52,6 +52,7 @@ class SourceTopic:
     qos: str = ""  # ROS 2 offered_qos_profiles (v8 YAML string) as stored
     count: int | None = None
     keys: list[Any] = field(default_factory=list)  # the source's connection objects
+    meta: dict[str, str] = field(default_factory=dict)  # MCAP channel metadata
 
 
 @dataclass
@@ -77,6 +78,7 @@ def _norm(name: str) -> str:
 
 class _Source:
     topics: dict[str, SourceTopic]
+    custom: dict[str, str] = {}  # ROS 2 custom_data (imupipe's stream metadata)
 
     def messages(self, keep: set[str], lo: int | None, hi: int | None) -> Iterator:
         """(topic, log_time, publish_time, bytes) in log-time order."""
@@ -124,6 +126,9 @@ class _Ros2Source(_Source):
 
         self.reader = Reader(path)
         self.reader.open()
+        from imupipe.plugins.rosbag import resolve_bag
+
+        self.custom = resolve_bag(path)[2]
         self.topics = {}
         for c in self.reader.connections:
             t = self.topics.get(c.topic)
@@ -206,6 +211,7 @@ class _McapSource(_Source):
                 ch.metadata.get("md5sum", "") if enc == "ros1" else "",
                 ch.metadata.get("offered_qos_profiles", ""),
                 count=0,
+                meta=dict(ch.metadata),
             )
         elif t.msgtype != msgtype or t.encoding != enc:
             raise DataError(
@@ -427,7 +433,7 @@ def _write(src, keep, lo, hi, dst_path, dst_fmt, storage, distro, report) -> Non
     if need_conv or dst_fmt != "mcap" or any(not t.msgdef for t in topics):
         types = _Types(topics, src_is2=encodings == {"cdr"})
     conv = {t.topic: types.converter(t.msgtype) for t in need_conv} if types else {}
-    writer = _open_writer(dst_path, dst_fmt, storage, distro, encodings, topics, target, types)
+    writer = _open_writer(dst_path, dst_fmt, storage, distro, topics, target, types, src)
     report.messages = {t: 0 for t in keep}
     ok = False
     try:
@@ -462,8 +468,36 @@ def _flush(writer, pending: list, conv: dict, report: CopyReport) -> None:
     writer.write_parts([(k, *v) for k, v in by_topic.items()])
 
 
+def _imupipe_meta(src: _Source) -> tuple[str | None, dict[str, str]]:
+    """imupipe's stream metadata of the source (the recorded field order and units, and
+    the fields per topic), so that the copy reads back into the same stream:
+    ``(schema JSON or None, {topic: comma-separated fields})``."""
+    import json
+
+    from imupipe.formats import log_streams as ls
+
+    schema = src.custom.get(ls.META_SCHEMA)
+    fields: dict[str, str] = {}
+    if ls.META_TOPICS in src.custom:
+        try:
+            fields = {
+                str(k): ",".join(map(str, v))
+                for k, v in json.loads(src.custom[ls.META_TOPICS]).items()
+            }
+        except (ValueError, TypeError, AttributeError):
+            fields = {}
+    for t in src.topics.values():
+        schema = schema or t.meta.get(ls.META_SCHEMA)
+        if ls.META_FIELDS in t.meta:
+            fields[t.topic] = t.meta[ls.META_FIELDS]
+    return schema, fields
+
+
 class _McapOut:
-    def __init__(self, path: Path, encodings, topics, target, types):
+    def __init__(self, path: Path, topics, target, types, src):
+        from imupipe.formats import log_streams as ls
+
+        schema_json, fields = _imupipe_meta(src)
         from imupipe.formats.mcap_write import McapLogWriter
 
         profile = "ros2" if set(target.values()) == {"cdr"} else "ros1"
@@ -476,7 +510,10 @@ class _McapOut:
             text = t.msgdef
             if not text and types is not None:
                 text, _ = types.definition(t.msgtype, 1 if enc == "ros1" else 2)
-            meta = {}
+            meta = {k: v for k, v in t.meta.items() if k != "offered_qos_profiles"}
+            if schema_json and t.topic in fields:
+                meta[ls.META_SCHEMA] = schema_json
+                meta[ls.META_FIELDS] = fields[t.topic]
             if enc == "cdr" and t.qos:
                 meta["offered_qos_profiles"] = t.qos
             if enc == "ros1":
@@ -505,7 +542,7 @@ class _McapOut:
 
 
 class _BagOut:
-    def __init__(self, path: Path, dst_fmt, storage, distro, topics, target, types):
+    def __init__(self, path: Path, dst_fmt, storage, distro, topics, target, types, src):
         from imupipe.formats.ros2_meta import parse_qos
         from imupipe.formats.rosbag_io import BagWriter
 
@@ -530,6 +567,19 @@ class _BagOut:
             self.w.add_topic(
                 t.topic, t.msgtype, msgdef=text, digest=digest, qos=parse_qos(t.qos) or None
             )
+        if dst_fmt == "ros2":
+            import json
+
+            from imupipe.formats import log_streams as ls
+
+            custom = dict(src.custom)
+            schema_json, fields = _imupipe_meta(src)
+            kept = {k: v.split(",") for k, v in fields.items() if k in {t.topic for t in topics}}
+            if schema_json and kept:
+                custom[ls.META_SCHEMA] = schema_json
+                custom[ls.META_TOPICS] = json.dumps(kept)
+            for k, v in custom.items():
+                self.w.set_custom_data(k, v)
 
     def write_parts(self, parts) -> None:
         for topic, t, _pub, datas in parts:
@@ -542,9 +592,9 @@ class _BagOut:
         self.w.abort(keep=keep)
 
 
-def _open_writer(dst_path, dst_fmt, storage, distro, encodings, topics, target, types):
+def _open_writer(dst_path, dst_fmt, storage, distro, topics, target, types, src):
     if dst_fmt == "mcap":
-        return _McapOut(dst_path, encodings, topics, target, types)
+        return _McapOut(dst_path, topics, target, types, src)
     if dst_fmt in ("bag", "ros2"):
-        return _BagOut(dst_path, dst_fmt, storage, distro, topics, target, types)
+        return _BagOut(dst_path, dst_fmt, storage, distro, topics, target, types, src)
     raise ConfigError(f"cannot copy topics to {dst_fmt}")

@@ -176,3 +176,20 @@ def test_ros2_distro_humble_iron_write_version_8(tmp_path, distro):
     assert "version: 8" in (out / "metadata.yaml").read_text()
     for d in ("humble", "iron", "jazzy"):
         assert read_metadata(out, d) == []
+
+
+def test_imupipe_stream_metadata_survives_the_copy(tmp_path):
+    """Field order and units recorded by imupipe (MCAP channel metadata, ROS 2
+    custom_data) go along, so the copy reads back into the same CSV."""
+    from tests.plugins.test_mcap import physical_csv
+
+    src = physical_csv(tmp_path / "phys.csv", 500)
+    a, b, c = tmp_path / "a.mcap", tmp_path / "b_ros2", tmp_path / "c.mcap"
+    assert imupipe("convert", src, a).exit_code == 0
+    assert imupipe("convert", a, b, "--to", "ros2").exit_code == 0
+    assert imupipe("convert", b, c).exit_code == 0
+    direct, copied = tmp_path / "direct.csv", tmp_path / "copied.csv"
+    assert imupipe("convert", a, direct).exit_code == 0
+    r = imupipe("convert", c, copied)
+    assert r.exit_code == 0, r.stderr
+    assert copied.read_text() == direct.read_text()
