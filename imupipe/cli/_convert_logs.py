@@ -75,7 +75,8 @@ def run_copy(
         dt = _time.perf_counter() - t0
         err(
             f"imupipe: {src} ({src_fmt}) -> {dst} ({dst_fmt}): {report.total:,} messages on "
-            f"{len(report.messages)} topics in {dt:.2f} s"
+            f"{len(report.messages)} topic{'s' if len(report.messages) != 1 else ''} in "
+            f"{dt:.2f} s"
         )
 
 

@@ -135,6 +135,7 @@ def summarize_csv(path: Path, column_map: dict[str, Any] | None = None) -> dict[
     return {
         "path": str(path),
         "format": "csv",
+        "column_map": column_map is not None,
         "messages": int(t.size),
         "samples": int(t.size),
         "topics": entries,
@@ -159,6 +160,8 @@ def format_other_text(s: dict[str, Any], *, max_gaps_per_topic: int = 10) -> str
     names = {"bag": "ROS 1 bag", "ros2": "ROS 2 bag", "csv": "CSV (canonical imupipe)"}
     out = [f"file:        {s['path']}"]
     fmt = names.get(s["format"], s["format"])
+    if s.get("column_map"):
+        fmt = "CSV (read with a column map)"
     if s.get("storage"):
         fmt += f" ({s['storage']} storage)"
     out.append(f"format:      {fmt}")

@@ -574,9 +574,9 @@ def stamp_problem(t: np.ndarray) -> str | None:
     if not len(t):
         return None
     if not t.any():
-        return f"are all 0 ({len(t)} messages)"
+        return f"are all 0 (the first {len(t)} messages)"
     if len(t) >= 3 and (t == t[0]).all():
-        return f"are all the same ({int(t[0])} ns, {len(t)} messages)"
+        return f"are all the same ({int(t[0])} ns, the first {len(t)} messages)"
     if len(t) >= 3:
         d = np.diff(t)
         back, fwd = int((d < 0).sum()), int((d > 0).sum())
