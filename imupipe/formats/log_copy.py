@@ -53,6 +53,9 @@ class SourceTopic:
     count: int | None = None
     keys: list[Any] = field(default_factory=list)  # the source's connection objects
     meta: dict[str, str] = field(default_factory=dict)  # MCAP channel metadata
+    #: an MCAP channel that is not ROS (json, protobuf, ...): copied verbatim to MCAP
+    #: with its schema (name, encoding, data), and only there
+    opaque: tuple[str, str, bytes] | None = None
 
 
 @dataclass
@@ -195,9 +198,24 @@ class _McapSource(_Source):
 
     def _add(self, ch, schema, count) -> None:
         enc = self._ENC.get(ch.message_encoding)
-        if schema is None or enc is None:
-            why = "no schema" if schema is None else f"message encoding {ch.message_encoding!r}"
-            self.skipped[ch.topic] = why
+        if schema is None:
+            self.skipped[ch.topic] = "a channel without schema"
+            return
+        if enc is None or schema.encoding not in ("ros1msg", "ros2msg", ""):
+            have = self.topics.get(ch.topic)
+            if have is not None and have.opaque is None:
+                raise DataError(f"{self.path}: topic {ch.topic} has ROS and non-ROS channels")
+            if have is None:
+                self.topics[ch.topic] = SourceTopic(
+                    ch.topic,
+                    schema.name,
+                    ch.message_encoding,
+                    count=count,
+                    meta=dict(ch.metadata),
+                    opaque=(schema.name, schema.encoding, bytes(schema.data)),
+                )
+            else:
+                have.count = None if count is None or have.count is None else have.count + count
             return
         t = self.topics.get(ch.topic)
         msgtype = _norm(schema.name)
@@ -381,6 +399,16 @@ def copy_log(
                 raise DataError(f"these topics cannot be copied: {text}")
             log.warning("these topics cannot be copied and are left out: %s", text)
         keep, report.excluded = select_topics(src.topics, include, exclude)
+        if dst_fmt != "mcap":
+            foreign = [t for t in keep if src.topics[t].opaque is not None]
+            if foreign:
+                text = "; ".join(
+                    f"{t} ({src.topics[t].encoding or 'no'} encoding)" for t in foreign
+                )
+                if strict:
+                    raise DataError(f"a ROS bag cannot hold these topics: {text}")
+                log.warning("a ROS bag cannot hold these topics; left out: %s", text)
+                keep = [t for t in keep if t not in foreign]
         if not keep:
             have = ", ".join(sorted(src.topics)) or "none"
             raise ConfigError(f"no topic of {src_path} is selected (its topics: {have})")
@@ -422,16 +450,17 @@ def _window(src: _Source, keep, start, end) -> tuple[int | None, int | None]:
 
 def _write(src, keep, lo, hi, dst_path, dst_fmt, storage, distro, report) -> None:
     topics = [src.topics[t] for t in keep]
-    encodings = {t.encoding for t in topics}
+    ros = [t for t in topics if t.opaque is None]
+    encodings = {t.encoding for t in ros}
     if dst_fmt == "mcap":
         target = {t.topic: t.encoding for t in topics}  # keep the source's encoding
     else:
         enc = "ros1" if dst_fmt == "bag" else "cdr"
         target = {t.topic: enc for t in topics}
-    need_conv = [t for t in topics if target[t.topic] != t.encoding]
+    need_conv = [t for t in ros if target[t.topic] != t.encoding]
     types = None
-    if need_conv or dst_fmt != "mcap" or any(not t.msgdef for t in topics):
-        types = _Types(topics, src_is2=encodings == {"cdr"})
+    if ros and (need_conv or dst_fmt != "mcap" or any(not t.msgdef for t in ros)):
+        types = _Types(ros, src_is2=encodings == {"cdr"})
     conv = {t.topic: types.converter(t.msgtype) for t in need_conv} if types else {}
     writer = _open_writer(dst_path, dst_fmt, storage, distro, topics, target, types, src)
     report.messages = {t: 0 for t in keep}
@@ -500,13 +529,25 @@ class _McapOut:
         schema_json, fields = _imupipe_meta(src)
         from imupipe.formats.mcap_write import McapLogWriter
 
-        profile = "ros2" if set(target.values()) == {"cdr"} else "ros1"
-        if len(set(target.values())) > 1:
-            profile = ""
+        encs = set(target.values())
+        profile = {frozenset({"cdr"}): "ros2", frozenset({"ros1"}): "ros1"}.get(
+            frozenset(encs), ""
+        )
         self.w = McapLogWriter(path, profile=profile, overwrite=True)
         self.w.open()
         for t in topics:
             enc = target[t.topic]
+            if t.opaque is not None:  # verbatim: schema and channel as they were
+                name, sch_enc, data = t.opaque
+                self.w.add_channel(
+                    t.topic,
+                    name,
+                    schema=data,
+                    schema_encoding=sch_enc,
+                    message_encoding=enc,
+                    metadata=t.meta,
+                )
+                continue
             text = t.msgdef
             if not text and types is not None:
                 text, _ = types.definition(t.msgtype, 1 if enc == "ros1" else 2)

@@ -193,3 +193,88 @@ def test_imupipe_stream_metadata_survives_the_copy(tmp_path):
     r = imupipe("convert", c, copied)
     assert r.exit_code == 0, r.stderr
     assert copied.read_text() == direct.read_text()
+
+
+def _mixed_mcap(path: Path) -> None:
+    """An MCAP (written by the mcap package) with a ROS 2 topic and a JSON topic."""
+    import json
+
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    String = ts.types["std_msgs/msg/String"]
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="test")
+        s1 = w.register_schema("std_msgs/msg/String", "ros2msg", b"string data")
+        s2 = w.register_schema("Point", "jsonschema", b'{"type": "object"}')
+        c1 = w.register_channel("/chatter", "cdr", s1)
+        c2 = w.register_channel("/points", "json", s2, metadata={"k": "v"})
+        for i in range(20):
+            data = bytes(ts.serialize_cdr(String(data=f"hi {i}"), "std_msgs/msg/String"))
+            w.add_message(c1, log_time=1000 + 10 * i, publish_time=1000 + 10 * i, data=data)
+            w.add_message(
+                c2, log_time=1005 + 10 * i, publish_time=1005, data=json.dumps({"x": i}).encode()
+            )
+        w.finish()
+
+
+def test_mcap_to_mcap_copies_non_ros_channels_verbatim(tmp_path):
+    src, out = tmp_path / "mixed.mcap", tmp_path / "out.mcap"
+    _mixed_mcap(src)
+    r = imupipe("convert", src, out)
+    assert r.exit_code == 0, r.stderr
+    assert doctor(out) == []
+
+    def content(p):
+        with p.open("rb") as f:
+            return [
+                (c.topic, c.message_encoding, s.name, s.encoding, s.data, m.log_time, m.data)
+                for s, c, m in make_reader(f).iter_messages()
+            ]
+
+    assert content(out) == content(src)
+    with out.open("rb") as f:
+        chans = {c.topic: c for c in make_reader(f).get_summary().channels.values()}
+    assert chans["/points"].metadata == {"k": "v"}
+
+
+def test_a_bag_cannot_hold_json_topics_and_says_so(tmp_path):
+    src = tmp_path / "mixed.mcap"
+    _mixed_mcap(src)
+    out = tmp_path / "out.bag"
+    r = imupipe("convert", src, out)
+    assert r.exit_code == 0, r.stderr
+    assert "/points (json encoding)" in r.stderr
+    got = read_all(out)
+    assert sorted(got) == ["/chatter"] and len(got["/chatter"][1]) == 20
+    assert got["/chatter"][2][3] == {"data": "hi 3"}
+    strict = tmp_path / "strict.bag"
+    r = imupipe("convert", src, strict, "--strict")
+    assert r.exit_code == 1 and "/points" in r.stderr and not strict.exists()
+
+
+def test_info_lists_every_topic(tmp_path):
+    import json
+
+    r = imupipe("info", DATA / "bags" / "rl_test1.bag", "--json")
+    assert r.exit_code == 0, r.stderr
+    s = json.loads(r.stdout)
+    counts = {t["topic"]: t["count"] for t in s["topics"]}
+    assert counts == {"/fix": 989, "/husky_velocity_controller/odom": 3952, "/imu/data": 11865}
+    mc = tmp_path / "t.mcap"
+    assert imupipe("convert", DATA / "bags" / "rl_test1.bag", mc).exit_code == 0
+    s = json.loads(imupipe("info", mc, "--json").stdout)
+    assert {t["topic"]: t["count"] for t in s["topics"]} == counts
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_imu_stream_ros2_output_is_read_by_every_distro(tmp_path, storage):
+    from tests.plugins.test_mcap import RAW_CSV
+
+    out = tmp_path / "imu_ros2"
+    r = imupipe("convert", RAW_CSV, out, "--to", "ros2", "--storage", storage)
+    assert r.exit_code == 0, r.stderr
+    for distro in ("humble", "iron", "jazzy", "rolling"):
+        assert read_metadata(out, distro) == [], distro
