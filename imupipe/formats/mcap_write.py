@@ -105,6 +105,10 @@ def _record_dtype(size: int) -> np.dtype:
     )
 
 
+def _sorted_times(t: np.ndarray) -> bool:
+    return bool(len(t) < 2 or (t[1:] >= t[:-1]).all())
+
+
 def _compressor(compression: str | CompressionType, level: int | None):
     if isinstance(compression, CompressionType):
         compression = {
@@ -498,7 +502,10 @@ class McapLogWriter:
             recs = []
             for cid, log, pub, payloads in prepared:
                 recs.append(self._records(cid, self._channel_seq[cid], log, pub, payloads))
-            self._add_interleaved(prepared, recs)
+            if self._same_rows(prepared, recs):
+                self._add_rows(prepared, recs)
+            else:
+                self._add_interleaved(prepared, recs)
             for cid, log, _pub, _p in prepared:
                 self._channel_seq[cid] = (self._channel_seq[cid] + len(log)) & 0xFFFFFFFF
         except BaseException:
@@ -580,48 +587,79 @@ class McapLogWriter:
             out.append(head + data)
         return out
 
+    @staticmethod
+    def _same_rows(prepared: list, recs: list) -> bool:
+        """All channels fixed-size with the same log times (a sink's topics of the same
+        rows): log-time order is then row by row, channel after channel."""
+        if not all(isinstance(r, np.ndarray) for r in recs):
+            return False
+        first = prepared[0][1]
+        return all(p[1] is first or np.array_equal(p[1], first) for p in prepared[1:])
+
+    def _add_rows(self, prepared: list, recs: list) -> None:
+        """The fast case of :meth:`_add_interleaved`: the records side by side, one row
+        per time (what a stable sort by log time gives), cut into chunks by rows."""
+        log = prepared[0][1]
+        if not _sorted_times(log):
+            self._add_interleaved(prepared, recs)
+            return
+        mat = np.hstack(recs)
+        width = mat.shape[1]
+        col = np.cumsum([0] + [r.shape[1] for r in recs[:-1]])
+        n = mat.shape[0]
+        start = 0
+        while start < n:
+            room = max(self.chunk_size - self._pending, 1)
+            stop = min(n, start + -(-room // width))
+            rows = np.arange(stop - start, dtype=np.uint64) * np.uint64(width)
+            entries = [
+                (cid, p_log[start:stop], rows + np.uint64(c))
+                for (cid, p_log, _pub, _p), c in zip(prepared, col.tolist(), strict=True)
+            ]
+            self._add_records(mat[start:stop].tobytes(), entries)
+            start = stop
+            if self._pending >= self.chunk_size:
+                self._finish_chunk()
+                self._flush_stream()
+
     def _add_interleaved(self, prepared: list, recs: list) -> None:
+        """Merge the channels' records into log-time order: one gather of their bytes
+        (no Python object per message), cut into chunks of ``chunk_size``."""
         logs = [p[1] for p in prepared]
         t_all = np.concatenate(logs)
         part = np.concatenate([np.full(len(x), i, np.int64) for i, x in enumerate(logs)])
         local = np.concatenate([np.arange(len(x), dtype=np.int64) for x in logs])
-        sizes_of = [
-            np.full(r.shape[0], r.shape[1], np.int64)
-            if isinstance(r, np.ndarray)
-            else np.fromiter(map(len, r), np.int64, len(r))
-            for r in recs
-        ]
+        flat, size_parts = [], []
+        for r in recs:
+            if isinstance(r, np.ndarray):
+                flat.append(r.reshape(-1))
+                size_parts.append(np.full(r.shape[0], r.shape[1], np.int64))
+            else:
+                flat.append(np.frombuffer(b"".join(r), np.uint8))
+                size_parts.append(np.fromiter(map(len, r), np.int64, len(r)))
+        src = np.concatenate(flat)
+        sizes_all = np.concatenate(size_parts)
+        src_start = np.cumsum(sizes_all) - sizes_all
         order = np.argsort(t_all, kind="stable")
-        sizes = np.concatenate(sizes_of)[order]
-        ends = np.cumsum(sizes)
-        starts = ends - sizes
+        ends = np.cumsum(sizes_all[order])
         n = len(order)
         pos = 0
         while pos < n:
             room = max(self.chunk_size - self._pending, 1)
-            base = int(starts[pos])
+            base = int(ends[pos - 1]) if pos else 0
             stop = max(int(np.searchsorted(ends, base + room, "right")), pos + 1)
             sel = order[pos:stop]
-            off = starts[pos:stop] - base
-            buf = np.empty(int(ends[stop - 1]) - base, dtype=np.uint8)
+            sz = sizes_all[sel]
+            dst = np.cumsum(sz) - sz
+            idx = np.repeat(src_start[sel] - dst, sz) + np.arange(int(dst[-1] + sz[-1]))
+            buf = src[idx]
             sel_part = part[sel]
             sel_local = local[sel]
             entries = []
             for i, (cid, log, _pub, _p) in enumerate(prepared):
                 m = sel_part == i
-                if not m.any():
-                    continue
-                li = sel_local[m]
-                oi = off[m]
-                r = recs[i]
-                if isinstance(r, np.ndarray):
-                    width = r.shape[1]
-                    buf[oi[:, None] + np.arange(width)] = r[li]
-                else:
-                    for o, j in zip(oi.tolist(), li.tolist(), strict=True):
-                        rec = r[j]
-                        buf[o : o + len(rec)] = np.frombuffer(rec, np.uint8)
-                entries.append((cid, log[li], oi.astype(np.uint64)))
+                if m.any():
+                    entries.append((cid, log[sel_local[m]], dst[m].astype(np.uint64)))
             self._add_records(buf.tobytes(), entries)
             pos = stop
             if self._pending >= self.chunk_size:

@@ -78,3 +78,34 @@ def test_doctor_sees_per_topic_blocks(tmp_path):
         w.write_batch("/b", t, None, np.zeros((10, 4), np.uint8))
     errors = doctor(out)
     assert len(errors) == 9 and "is less than the latest log time 9" in errors[0]
+
+
+@pytest.mark.parametrize("chunk_size", [1 << 20, 900])
+def test_sink_rows_of_several_topics_in_order(tmp_path, chunk_size):
+    """The fast path: several topics of the same rows, side by side."""
+    out = tmp_path / "rows.mcap"
+    n = 300
+    t = np.arange(n, dtype=np.int64) * 10_000_000 + 1_700_000_000_000_000_000
+    rng = np.random.default_rng(2)
+    fields = {"accel": rng.random((n, 3)), "gyro": rng.random((n, 3)), "mag": rng.random((n, 3))}
+    units = {"accel": "g", "gyro": "deg/s", "mag": "uT"}
+    with McapLogWriter(out, chunk_size=chunk_size) as w:
+        for k in range(0, n, 100):
+            part = {f: v[k : k + 100] for f, v in fields.items()}
+            w.write_fields_multi(
+                [
+                    ("/imu/data_raw", {"accel": part["accel"], "gyro": part["gyro"]}),
+                    ("/imu/mag", {"mag": part["mag"]}),
+                ],
+                t[k : k + 100],
+                units,
+            )
+    assert doctor(out) == []
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        messages = reader.iter_messages(log_time_order=False)  # file order
+        got = [(c.topic, m.log_time, m.sequence) for _s, c, m in messages]
+        chunks = len(reader.get_summary().chunk_indexes)
+    want = [(tp, int(x), i) for i, x in enumerate(t) for tp in ("/imu/data_raw", "/imu/mag")]
+    assert got == want
+    assert (chunks > 10) == (chunk_size == 900)
