@@ -5,6 +5,8 @@
   ``--time``, ``--strict``) when a log is read into a CSV (or with ``--fields``).
 - :func:`report_left_out`: the one warning (or, with ``--strict``, the error) that
   names every topic the IMU stream path does not carry.
+- :func:`refuse_lost_fields`: with ``--strict``, a field of the stream that the output
+  sink cannot write (its warning says which) is an error instead.
 """
 
 from __future__ import annotations
@@ -121,3 +123,15 @@ def report_left_out(source: Any, dst_fmt: str, strict: bool) -> None:
     if strict:
         raise DataError(f"--strict: {text}")
     err(f"imupipe: warning: {text}")
+
+
+def refuse_lost_fields(built: Any, upstream: str) -> None:
+    """``--strict``: exit 1 (before writing) when the sink leaves fields of its input out."""
+    sink = built.sinks()["output"]
+    plan = getattr(sink, "plan", None)
+    if plan is None:  # the csv sink writes every field
+        return
+    have = built.schemas[upstream]
+    lost = [n for n in have.names if n not in plan.schema.names and n != "t_host_ns"]
+    if lost:
+        raise DataError(f"--strict: the output cannot hold the fields {', '.join(lost)}")

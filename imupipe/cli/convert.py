@@ -326,6 +326,10 @@ def convert(
             from imupipe.cli._convert_logs import report_left_out
 
             report_left_out(built.sources()["input"], dst_fmt, strict)
+        if strict:
+            from imupipe.cli._convert_logs import refuse_lost_fields
+
+            refuse_lost_fields(built, "trim" if "trim" in spec.nodes else "input")
         total = None if start or end else built.sources()["input"].total_hint()
         report = run_graph(
             built, batch_size=batch_size, progress=Progress(total), discard_on_error=True

@@ -278,3 +278,29 @@ def test_imu_stream_ros2_output_is_read_by_every_distro(tmp_path, storage):
     assert r.exit_code == 0, r.stderr
     for distro in ("humble", "iron", "jazzy", "rolling"):
         assert read_metadata(out, distro) == [], distro
+
+
+def test_strict_refuses_fields_the_output_cannot_hold(tmp_path):
+    src = tmp_path / "dev.csv"
+    src.write_text(
+        "t_ns,accel_x [g],accel_y [g],accel_z [g],t_device_ms [ms]\n"
+        "1000,0,0,1,5\n2000,0,0,1,6\n3000,0,0,1,7\n"
+    )
+    out = tmp_path / "dev.mcap"
+    r = imupipe("convert", src, out)
+    assert r.exit_code == 0 and "t_device_ms" in r.stderr  # said, and written without it
+    out.unlink()
+    r = imupipe("convert", src, out, "--strict")
+    assert r.exit_code == 1 and "cannot hold the fields t_device_ms" in r.stderr
+    assert not out.exists()
+
+
+def test_strict_refuses_topics_left_out_of_a_csv(tmp_path):
+    out = tmp_path / "imu.csv"
+    r = imupipe("convert", DATA / "bags" / "rl_test1.bag", out, "--strict")
+    assert r.exit_code == 1
+    assert "/fix (sensor_msgs/msg/NavSatFix, 989 messages)" in r.stderr
+    assert not out.exists()
+    r = imupipe("convert", DATA / "bags" / "rl_test1.bag", out)
+    assert r.exit_code == 0
+    assert r.stderr.count("left out:") == 1 and "/husky_velocity_controller/odom" in r.stderr
