@@ -252,8 +252,8 @@ def convert(
     strict: Annotated[
         bool,
         typer.Option(
-            help="any loss (a topic left out, unusable stamps) is an error: exit 1, nothing "
-            "written"
+            help="any loss (a topic or field left out, unusable stamps) is an error: exit 1, "
+            "nothing written"
         ),
     ] = False,
     batch_size: Annotated[int, typer.Option(min=1, help="samples per batch")] = DEFAULT_BATCH_SIZE,
