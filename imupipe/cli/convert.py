@@ -286,6 +286,14 @@ def convert(
         if src_fmt in LOG_FORMATS and dst_fmt in LOG_FORMATS and fields is None:
             from imupipe.cli._convert_logs import run_copy
 
+            stream_only = (("--imu-topic", imu_topic), ("--time", time), ("--columns", columns))
+            for name, value in stream_only:
+                if value is not None:
+                    raise ConfigError(
+                        f"{name} applies to the IMU stream (a CSV output, or with --fields); "
+                        "between bag, ros2 and mcap every topic is copied as it is"
+                    )
+
             run_copy(
                 src, src_fmt, dst, dst_fmt,
                 topics=topics, exclude=exclude_topics, start=start, end=end,

@@ -304,3 +304,9 @@ def test_strict_refuses_topics_left_out_of_a_csv(tmp_path):
     r = imupipe("convert", DATA / "bags" / "rl_test1.bag", out)
     assert r.exit_code == 0
     assert r.stderr.count("left out:") == 1 and "/husky_velocity_controller/odom" in r.stderr
+
+
+def test_stream_options_are_refused_for_a_copy(tmp_path):
+    r = imupipe("convert", DATA / "bags" / "rl_test2.bag", tmp_path / "x.mcap", "--time", "log")
+    assert r.exit_code == 2 and "--time applies to the IMU stream" in r.stderr
+    assert not (tmp_path / "x.mcap").exists()
