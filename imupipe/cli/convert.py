@@ -278,6 +278,8 @@ def convert(
             raise ConfigError(f"--storage {storage!r}: use sqlite3 or mcap")
         if ros2_distro is not None and ros2_distro not in ROS2_DISTROS:
             raise ConfigError(f"--ros2-distro {ros2_distro!r}: use {', '.join(ROS2_DISTROS)}")
+        if ros2_distro is not None and dst_fmt != "ros2":
+            raise ConfigError("--ros2-distro applies to ROS 2 bag output (--to ros2) only")
         if time is not None and time not in ("header", "log"):
             raise ConfigError(f"--time {time!r}: use header or log")
         if src_fmt != "ros2" and not src.exists():
