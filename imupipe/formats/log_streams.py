@@ -275,6 +275,15 @@ class LogSourceParams(Params):
         description="emit the log (receive) time as field t_host_ns; default: when the "
         "stream had t_host_ns when it was written",
     )
+    time: Literal["header", "log"] = ParamField(
+        "header",
+        description="which time becomes t_ns: 'header' (the header stamp) or 'log' (the "
+        "log / receive time). Header stamps that are all 0, constant or running backwards "
+        "fall back to the log time, with a warning naming the topic",
+    )
+    strict_stamps: bool = ParamField(
+        False, description="unusable header stamps are an error instead of a fallback"
+    )
 
 
 class LogSinkParams(Params):
@@ -282,7 +291,17 @@ class LogSinkParams(Params):
     fields: list[str] | None = ParamField(
         None, description="fields to write, in this order (default: every field that fits)"
     )
-    frame_id: str = ParamField(rc.DEFAULT_FRAME_ID, description="header.frame_id")
+    frame_id: str | None = ParamField(
+        None,
+        description="header.frame_id; default: the frame_id of the input's messages (a log "
+        "source records it per message type), else imu_link",
+    )
+    covariances: dict[str, list[float] | float] = ParamField(
+        default_factory=dict,
+        description="covariance fields to write, e.g. {linear_acceleration_covariance: [9 "
+        "values], variance: 0.01}; default: those of the input's messages, else 0 "
+        "(unknown) and -1 where a field is not provided",
+    )
 
 
 # ------------------------------------------------------------------------ reading
@@ -413,6 +432,56 @@ def _absent(t: LogTopic, name: str, dec: rc.Decoded) -> bool:
     return False
 
 
+#: Schema metadata key: per message type (Imu, MagneticField, Temperature), the
+#: frame_id and covariances of the source's first message (what a log sink writes back)
+META_MESSAGES = "ros_messages"
+
+
+def message_extras(inv: LogInventory, plan: ReadPlan) -> dict[str, dict[str, Any]]:
+    """``{msgtype: {"topic", "frame_id", covariance fields}}`` from the first message of
+    each Imu / MagneticField / Temperature topic read (files imupipe did not write; an
+    imupipe file's own frame_id and covariances are its sink's)."""
+    out: dict[str, dict[str, Any]] = {}
+    for tr in plan.topics:
+        if tr.msgtype not in rc.COVARIANCES or tr.msgtype in out:
+            continue
+        t = inv.topics.get(tr.topic)
+        if t is None or not t.sample:
+            continue
+        try:
+            msg = _deserialize(t.sample[0], tr.msgtype, tr.ros_version)
+        except Exception:  # a broken first message: nothing to carry over
+            continue
+        info: dict[str, Any] = {"topic": tr.topic, "frame_id": str(msg.header.frame_id)}
+        for name in rc.COVARIANCES[tr.msgtype]:
+            v = getattr(msg, name)
+            info[name] = float(v) if np.ndim(v) == 0 else [float(x) for x in np.ravel(v)]
+        out[tr.msgtype] = info
+    return out
+
+
+def _deserialize(data: bytes, msgtype: str, ros_version: int) -> Any:
+    from rosbags.typesys import Stores, get_typestore
+
+    if ros_version == 1:
+        return get_typestore(Stores.ROS1_NOETIC).deserialize_ros1(data, msgtype)
+    return get_typestore(Stores.ROS2_HUMBLE).deserialize_cdr(data, msgtype)
+
+
+def sink_extras(schema: Schema, params: LogSinkParams) -> dict[str, dict[str, Any]]:
+    """Per message type, the ``frame_id`` and ``covariances`` a log sink encodes with:
+    its parameters first, then the input's metadata (:data:`META_MESSAGES`)."""
+    recorded = schema.metadata.get(META_MESSAGES) or {}
+    out: dict[str, dict[str, Any]] = {}
+    for msgtype, names in rc.COVARIANCES.items():
+        rec = recorded.get(msgtype, {})
+        cov = {n: rec[n] for n in names if n in rec}
+        cov.update({n: v for n, v in params.covariances.items() if n in names})
+        frame = params.frame_id or rec.get("frame_id") or rc.DEFAULT_FRAME_ID
+        out[msgtype] = {"frame_id": frame, "covariances": cov or None}
+    return out
+
+
 def plan_read(inv: LogInventory, p: LogSourceParams) -> ReadPlan:
     """Decide the topics to read and the stream schema (build time)."""
     inv.require_imu()
@@ -496,6 +565,26 @@ def plan_read(inv: LogInventory, p: LogSourceParams) -> ReadPlan:
     return ReadPlan(topics, schema, bool(log_time))
 
 
+def stamp_problem(t: np.ndarray) -> str | None:
+    """What is wrong with a topic's first header stamps (None: they look like a clock).
+
+    All zero (simulated or hard-coded publishers), constant (a stamp set once), or
+    running backwards (more steps back than forward)."""
+    t = np.asarray(t, np.int64)
+    if not len(t):
+        return None
+    if not t.any():
+        return f"are all 0 (the first {len(t)} messages)"
+    if len(t) >= 3 and (t == t[0]).all():
+        return f"are all the same ({int(t[0])} ns, the first {len(t)} messages)"
+    if len(t) >= 3:
+        d = np.diff(t)
+        back, fwd = int((d < 0).sum()), int((d > 0).sum())
+        if back > fwd:
+            return f"run backwards ({back} of {len(d)} steps go back)"
+    return None
+
+
 @dataclass
 class _Part:
     """Messages of one topic, sorted by stamp: stamps, log times, columns, presence."""
@@ -576,8 +665,13 @@ class StreamMerger:
         reorder_window_s: float = 1.0,
         logger: logging.Logger | None = None,
         max_queue: int = MAX_QUEUE,
+        time: str = "header",
+        strict_stamps: bool = False,
     ):
         self.plan = plan
+        self.time = time  # "header" or "log": what becomes t_ns
+        self.strict_stamps = strict_stamps
+        self._stamps_checked: set[str] = set()
         self.batch_size = batch_size
         self.join = join
         self.max_age = None if max_age_s is None else round(max_age_s * 1e9)
@@ -638,6 +732,13 @@ class StreamMerger:
             datas.clear()
             blocks.clear()
             self.messages[topic] += len(part)
+            if self.time == "header" and topic not in self._stamps_checked and len(part):
+                self._stamps_checked.add(topic)
+                problem = stamp_problem(part.t)
+                if problem is not None:
+                    self._fall_back_to_log_time(topic, problem)
+            if self.time == "log":
+                part = _Part(part.log, part.log, part.cols, part.ok)
             if self._released != _NEG:
                 fresh = part.t > self._released
                 if not fresh.all():
@@ -655,6 +756,22 @@ class StreamMerger:
                 part = part.take(np.argsort(part.t, kind="stable"))
             self._queue[topic] = part
         self._n_raw = 0
+
+    def _fall_back_to_log_time(self, topic: str, problem: str) -> None:
+        """Every topic of the stream takes the log time as t_ns from now on (one clock
+        for the join); what is queued already is re-keyed."""
+        text = f"{topic}: the header stamps {problem}"
+        if self.strict_stamps:
+            raise DataError(f"{text} (strict: not falling back to the log time)")
+        self.log.warning("%s; t_ns is the log (receive) time instead", text)
+        self.time = "log"
+        for name, q in self._queue.items():
+            if q is not None and len(q):
+                q = _Part(q.log, q.log, q.cols, q.ok)
+                if not _sorted(q.t):
+                    q = q.take(np.argsort(q.t, kind="stable"))
+                self._queue[name] = q
+                self._max_seen[name] = int(q.t.max())
 
     def _decode(self, tr: TopicRead, times: list[int], datas: list[bytes]) -> _Part:
         dec = rc.decode_msgtype(

@@ -49,7 +49,7 @@ import os
 import struct
 import time
 import zlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from concurrent import futures
 from concurrent.futures import Future, ThreadPoolExecutor
 from importlib.metadata import PackageNotFoundError, version
@@ -103,6 +103,10 @@ def _record_dtype(size: int) -> np.dtype:
             "itemsize": _MSG_HEADER + size,
         }
     )
+
+
+def _sorted_times(t: np.ndarray) -> bool:
+    return bool(len(t) < 2 or (t[1:] >= t[:-1]).all())
 
 
 def _compressor(compression: str | CompressionType, level: int | None):
@@ -306,6 +310,7 @@ class McapLogWriter:
         msgtype: str | None = None,
         *,
         schema: bytes | None = None,
+        schema_encoding: str = "ros2msg",
         message_encoding: str = "cdr",
         metadata: Mapping[str, str] | None = None,
     ) -> int:
@@ -323,14 +328,22 @@ class McapLogWriter:
             if topic not in rc.TOPICS:
                 raise KeyError(f"topic {topic!r} is not an imupipe topic; give its msgtype")
             msgtype = rc.TOPICS[topic].msgtype
-        sid = self.add_schema(msgtype, ros2_schema(msgtype) if schema is None else schema)
+        data = ros2_schema(msgtype) if schema is None else schema
+        sid = self.add_schema(msgtype, data, schema_encoding)
+        meta = dict(metadata or {})
+        ros2 = self.profile == "ros2" and message_encoding == "cdr"
+        if ros2 and "offered_qos_profiles" not in meta:
+            # the ROS 2 profile's channel metadata (what rosbag2's mcap storage writes)
+            from imupipe.formats.ros2_meta import qos_yaml
+
+            meta["offered_qos_profiles"] = qos_yaml()
         cid = len(self._channels) + 1
         channel = Channel(
             id=cid,
             topic=topic,
             message_encoding=message_encoding,
             schema_id=sid,
-            metadata=dict(metadata or {}),
+            metadata=meta,
         )
         b = RecordBuilder()
         channel.write(b)
@@ -379,6 +392,7 @@ class McapLogWriter:
         *,
         log_time_ns: Any = None,
         frame_id: str = rc.DEFAULT_FRAME_ID,
+        covariances: Mapping[str, Any] | None = None,
     ) -> None:
         """Encode imupipe fields for ``topic`` (``ros_codec.encode``) and write them.
 
@@ -386,7 +400,15 @@ class McapLogWriter:
         (default ``t_ns``).
         """
         msgtype = self._msgtype(topic)
-        rows = rc.encode(topic, t_ns, fields, units, frame_id=frame_id, msgtype=msgtype)
+        rows = rc.encode(
+            topic,
+            t_ns,
+            fields,
+            units,
+            frame_id=frame_id,
+            msgtype=msgtype,
+            covariances=covariances,
+        )
         t = np.asarray(t_ns, dtype=np.int64)
         self.write_batch(topic, t if log_time_ns is None else log_time_ns, t, rows)
 
@@ -452,6 +474,198 @@ class McapLogWriter:
         ):
             self.flush()
 
+    def write_multi(self, parts: Sequence[tuple[str, Any, Any, Any]]) -> None:
+        """Write the messages of several topics, merged into log-time order.
+
+        ``parts`` holds ``(topic, log_time_ns, publish_time_ns, payloads)`` as for
+        :meth:`write_batch`. The messages go to the file sorted by log time (stable:
+        equal times keep the order of ``parts``), so a file written batch by batch
+        from time-ordered batches is in log-time order across channels, as
+        ``mcap doctor --strict-message-order`` and streaming readers expect.
+        """
+        prepared = []
+        for topic, log_time_ns, publish_time_ns, payloads in parts:
+            cid = self._topic_channel.get(topic) or self.add_channel(topic)
+            log, pub = self._times(log_time_ns, publish_time_ns)
+            if log.shape[0] == 0:
+                continue
+            prepared.append((cid, log, pub, payloads))
+        if not prepared:
+            return
+        if len(prepared) == 1:
+            cid, log, pub, payloads = prepared[0]
+            self.write_batch(self._channels[cid].topic, log, pub, payloads)
+            return
+        self.open()
+        snapshot = self._snapshot()
+        try:
+            recs = []
+            for cid, log, pub, payloads in prepared:
+                recs.append(self._records(cid, self._channel_seq[cid], log, pub, payloads))
+            if self._same_rows(prepared, recs):
+                self._add_rows(prepared, recs)
+            else:
+                self._add_interleaved(prepared, recs)
+            for cid, log, _pub, _p in prepared:
+                self._channel_seq[cid] = (self._channel_seq[cid] + len(log)) & 0xFFFFFFFF
+        except BaseException:
+            self._restore(snapshot)
+            raise
+        if (
+            self.flush_interval_s is not None
+            and time.monotonic() - self._last_flush >= self.flush_interval_s
+        ):
+            self.flush()
+
+    def write_fields_multi(
+        self,
+        items: Sequence[tuple[str, Mapping[str, Any]]],
+        t_ns: Any,
+        units: Mapping[str, str] | None = None,
+        *,
+        log_time_ns: Any = None,
+        frame_id: str = rc.DEFAULT_FRAME_ID,
+        extras: Mapping[str, Mapping[str, Any]] | None = None,
+    ) -> None:
+        """:meth:`write_fields` for several topics of the same rows, in log-time order
+        across the topics (see :meth:`write_multi`). ``extras``: per topic, keyword
+        arguments of ``ros_codec.encode`` (``frame_id``, ``covariances``)."""
+        t = np.asarray(t_ns, dtype=np.int64)
+        log = t if log_time_ns is None else log_time_ns
+        parts = []
+        for topic, fields in items:
+            if topic not in self._topic_channel:
+                self.add_channel(topic)
+            msgtype = self._msgtype(topic)
+            kw = {"frame_id": frame_id, **(extras or {}).get(topic, {})}
+            rows = rc.encode(topic, t_ns, fields, units, msgtype=msgtype, **kw)
+            parts.append((topic, log, t, rows))
+        self.write_multi(parts)
+
+    def _times(self, log_time_ns: Any, publish_time_ns: Any) -> tuple[np.ndarray, np.ndarray]:
+        log = np.asarray(log_time_ns, dtype=np.int64).reshape(-1)
+        pub = log if publish_time_ns is None else np.asarray(publish_time_ns, dtype=np.int64)
+        pub = pub.reshape(-1)
+        if pub.shape[0] != log.shape[0]:
+            raise ValueError("log_time_ns and publish_time_ns differ in length")
+        if log.shape[0] and (log.min() < 0 or pub.min() < 0):
+            raise ValueError("MCAP times must be non-negative")
+        return log, pub
+
+    def _records(self, cid, seq0, log, pub, payloads) -> np.ndarray | list[bytes]:
+        """The message records of one channel: an (n, size) uint8 matrix when the
+        payloads have one size, else a list of bytes."""
+        n = log.shape[0]
+        mat = rc.as_payload_matrix(payloads)
+        if mat is not None:
+            if mat.shape[0] != n:
+                raise ValueError(f"{mat.shape[0]} payloads for {n} times")
+            size = mat.shape[1]
+            recs = np.empty(n, dtype=_record_dtype(size))
+            recs["op"] = Opcode.MESSAGE
+            recs["len"] = _MSG_HEADER - 9 + size
+            recs["channel"] = cid
+            recs["seq"] = (np.arange(n, dtype=np.int64) + seq0) & 0xFFFFFFFF
+            recs["log"] = log
+            recs["pub"] = pub
+            recs["data"] = mat
+            return recs.view(np.uint8).reshape(n, _MSG_HEADER + size)
+        if len(payloads) != n:
+            raise ValueError(f"{len(payloads)} payloads for {n} times")
+        pack = struct.Struct("<BQHIQQ").pack
+        out = []
+        for j in range(n):
+            data = bytes(payloads[j])
+            head = pack(
+                Opcode.MESSAGE,
+                _MSG_HEADER - 9 + len(data),
+                cid,
+                (seq0 + j) & 0xFFFFFFFF,
+                int(log[j]),
+                int(pub[j]),
+            )
+            out.append(head + data)
+        return out
+
+    @staticmethod
+    def _same_rows(prepared: list, recs: list) -> bool:
+        """All channels fixed-size with the same log times (a sink's topics of the same
+        rows): log-time order is then row by row, channel after channel."""
+        if not all(isinstance(r, np.ndarray) for r in recs):
+            return False
+        first = prepared[0][1]
+        return all(p[1] is first or np.array_equal(p[1], first) for p in prepared[1:])
+
+    def _add_rows(self, prepared: list, recs: list) -> None:
+        """The fast case of :meth:`_add_interleaved`: the records side by side, one row
+        per time (what a stable sort by log time gives), cut into chunks by rows."""
+        log = prepared[0][1]
+        if not _sorted_times(log):
+            self._add_interleaved(prepared, recs)
+            return
+        mat = np.hstack(recs)
+        width = mat.shape[1]
+        col = np.cumsum([0] + [r.shape[1] for r in recs[:-1]])
+        n = mat.shape[0]
+        start = 0
+        while start < n:
+            room = max(self.chunk_size - self._pending, 1)
+            stop = min(n, start + -(-room // width))
+            rows = np.arange(stop - start, dtype=np.uint64) * np.uint64(width)
+            entries = [
+                (cid, p_log[start:stop], rows + np.uint64(c))
+                for (cid, p_log, _pub, _p), c in zip(prepared, col.tolist(), strict=True)
+            ]
+            self._add_records(mat[start:stop].tobytes(), entries)
+            start = stop
+            if self._pending >= self.chunk_size:
+                self._finish_chunk()
+                self._flush_stream()
+
+    def _add_interleaved(self, prepared: list, recs: list) -> None:
+        """Merge the channels' records into log-time order: one gather of their bytes
+        (no Python object per message), cut into chunks of ``chunk_size``."""
+        logs = [p[1] for p in prepared]
+        t_all = np.concatenate(logs)
+        part = np.concatenate([np.full(len(x), i, np.int64) for i, x in enumerate(logs)])
+        local = np.concatenate([np.arange(len(x), dtype=np.int64) for x in logs])
+        flat, size_parts = [], []
+        for r in recs:
+            if isinstance(r, np.ndarray):
+                flat.append(r.reshape(-1))
+                size_parts.append(np.full(r.shape[0], r.shape[1], np.int64))
+            else:
+                flat.append(np.frombuffer(b"".join(r), np.uint8))
+                size_parts.append(np.fromiter(map(len, r), np.int64, len(r)))
+        src = np.concatenate(flat)
+        sizes_all = np.concatenate(size_parts)
+        src_start = np.cumsum(sizes_all) - sizes_all
+        order = np.argsort(t_all, kind="stable")
+        ends = np.cumsum(sizes_all[order])
+        n = len(order)
+        pos = 0
+        while pos < n:
+            room = max(self.chunk_size - self._pending, 1)
+            base = int(ends[pos - 1]) if pos else 0
+            stop = max(int(np.searchsorted(ends, base + room, "right")), pos + 1)
+            sel = order[pos:stop]
+            sz = sizes_all[sel]
+            dst = np.cumsum(sz) - sz
+            idx = np.repeat(src_start[sel] - dst, sz) + np.arange(int(dst[-1] + sz[-1]))
+            buf = src[idx]
+            sel_part = part[sel]
+            sel_local = local[sel]
+            entries = []
+            for i, (cid, log, _pub, _p) in enumerate(prepared):
+                m = sel_part == i
+                if m.any():
+                    entries.append((cid, log[sel_local[m]], dst[m].astype(np.uint64)))
+            self._add_records(buf.tobytes(), entries)
+            pos = stop
+            if self._pending >= self.chunk_size:
+                self._finish_chunk()
+                self._flush_stream()
+
     def _snapshot(self) -> tuple:
         return (
             self._chunks_closed,
@@ -478,16 +692,23 @@ class McapLogWriter:
         ) = snapshot
 
     def _add_block(self, cid: int, block: bytes, log: np.ndarray, offsets: np.ndarray) -> None:
-        lo, hi = int(log.min()), int(log.max())
+        self._add_records(block, [(cid, log, offsets)])
+
+    def _add_records(self, block: bytes, entries: list[tuple[int, np.ndarray, np.ndarray]]) -> None:
+        """Append ``block`` (message records) to the pending chunk; ``entries`` holds
+        each channel's log times and record offsets within the block."""
+        lo = min(int(log.min()) for _c, log, _o in entries)
+        hi = max(int(log.max()) for _c, log, _o in entries)
         if self._pending_msgs == 0:
             self._chunk_t_min, self._chunk_t_max = lo, hi
         else:
             self._chunk_t_min = min(self._chunk_t_min, lo)
             self._chunk_t_max = max(self._chunk_t_max, hi)
-        self._index.setdefault(cid, []).append((log, offsets + self._pending))
+        for cid, log, offsets in entries:
+            self._index.setdefault(cid, []).append((log, offsets + np.uint64(self._pending)))
+            self._pending_msgs += len(log)
         self._blocks.append(block)
         self._pending += len(block)
-        self._pending_msgs += len(log)
 
     def _add_fixed(self, cid, seq0, start, stop, log, pub, mat) -> None:
         k = stop - start

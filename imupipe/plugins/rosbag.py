@@ -180,6 +180,11 @@ class RosbagSinkParams(ls.LogSinkParams):
         description="ROS 2: also write the orientation (dcm) as tf2_msgs/msg/TFMessage on /tf "
         "(world -> frame_id, ENU world), which Foxglove's 3D panel shows as a turning frame",
     )
+    ros2_distro: Literal["humble", "iron", "jazzy", "rolling"] | None = ParamField(
+        None,
+        description="ROS 2 distro the bag's metadata.yaml is written for (jazzy, rolling: "
+        "version 9); default: version 8, which Humble, Iron and Jazzy all read",
+    )
 
 
 class RosbagSink(LogSink):
@@ -225,6 +230,7 @@ class RosbagSink(LogSink):
             kind=self.kind,  # type: ignore[arg-type]
             storage=self.params.storage,
             compression=self.compression,
+            distro=self.params.ros2_distro,
             overwrite=True,
         )
         w.open()
