@@ -1,3 +1,3 @@
-from imupipe.cli.app import main
+from imupipe.cli.entry import main
 
 main()

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import importlib.util
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -278,17 +277,18 @@ def save_figure(fig: Figure, path: Path, *, dpi: int = 100) -> None:
     """Write ``fig`` to ``path`` atomically (temporary file beside it, then rename)."""
     fmt = image_format(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    from imupipe import outputs
+
+    fh, tmp = outputs.open_temp(path)
     try:
-        with os.fdopen(fd, "wb") as fh:
+        with fh:
             fig.savefig(fh, format=fmt, dpi=dpi)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; an image is not
-        os.replace(tmp, path)
+            fh.flush()
+            os.fsync(fh.fileno())
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        outputs.discard(tmp)
         raise
+    outputs.commit(tmp, path)
 
 
 __all__ = [

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from typing import Annotated, Any
 
 import typer
@@ -82,4 +83,10 @@ def command_tree(width: int | None = None) -> list[tuple[str, Any, Any]]:
 
 
 def main() -> None:
-    app()
+    try:
+        app()
+    except KeyboardInterrupt:  # before a command's own handling started
+        from imupipe import signals
+
+        sys.stderr.write(f"imupipe: interrupted by {signals.name()} while starting\n")
+        sys.exit(signals.exit_code())

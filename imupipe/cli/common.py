@@ -15,6 +15,7 @@ import typer
 from imupipe.errors import GraphError, ImupipeError
 from imupipe.pipeline.build import BuiltGraph, build_graph
 from imupipe.pipeline.graph import load_graph
+from imupipe.terminal import SafeFormatter, printable
 
 T = TypeVar("T")
 
@@ -24,8 +25,8 @@ class State:
 
 
 def err(message: str) -> None:
-    """One diagnostic line on stderr."""
-    typer.echo(message, err=True)
+    """One diagnostic line on stderr (control characters from files shown escaped)."""
+    typer.echo(printable(message), err=True)
 
 
 def setup_logging(debug: bool) -> None:
@@ -38,13 +39,21 @@ def setup_logging(debug: bool) -> None:
         stream=sys.stderr,
         force=True,
     )
+    for h in logging.getLogger().handlers:  # names from files must not drive the terminal
+        h.setFormatter(SafeFormatter(h.formatter._fmt if h.formatter else None))
     logging.getLogger("imupipe").setLevel(logging.DEBUG if debug else logging.INFO)
 
 
 def guarded(fn: Callable[[], T]) -> T:
-    """Run ``fn``; turn imupipe errors into one clear stderr line and the right exit code."""
+    """Run ``fn``; turn imupipe errors into one clear stderr line and the right exit code.
+
+    SIGTERM and SIGHUP are routed to SIGINT's handler meanwhile (:mod:`imupipe.signals`):
+    outputs are flushed and closed as on Ctrl-C, and the exit code is 128 + n."""
+    from imupipe import signals
+
     try:
-        return fn()
+        with signals.handled():
+            return fn()
     except BrokenPipeError:
         _quiet_broken_pipe()
     except GraphError as exc:
@@ -58,16 +67,27 @@ def guarded(fn: Callable[[], T]) -> T:
             _quiet_broken_pipe()  # e.g. `imupipe run ... | head`: the reader left
         if State.debug:
             traceback.print_exc()
-        err(f"imupipe: error: {exc}")
+        err(f"imupipe: error: {printable(str(exc))}")
         raise typer.Exit(exc.exit_code) from None
     except KeyboardInterrupt:
-        err("imupipe: interrupted")
-        raise typer.Exit(130) from None
+        err(f"imupipe: interrupted by {signals.name()}")
+        raise typer.Exit(signals.exit_code()) from None
+    except MemoryError:
+        err("imupipe: error: out of memory (an input too large or malformed?)")
+        raise typer.Exit(1) from None
+    except RecursionError:
+        err("imupipe: error: the input nests too deeply")
+        raise typer.Exit(1) from None
     except OSError as exc:
         if State.debug:
             traceback.print_exc()
         where = f": {exc.filename}" if exc.filename else ""
-        err(f"imupipe: error: {exc.strerror or exc}{where}")
+        err(f"imupipe: error: {exc.strerror or exc}{printable(where)}")
+        raise typer.Exit(1) from None
+    except UnicodeError as exc:
+        if State.debug:
+            traceback.print_exc()
+        err(f"imupipe: error: the input is not text in the expected encoding ({exc.reason})")
         raise typer.Exit(1) from None
 
 

@@ -39,6 +39,11 @@ from imupipe.serial import make_parser
 
 FORMATS = ("csv", "mcap")
 _EXT = {".csv": "csv", ".mcap": "mcap"}
+#: sink parameters of a live recording: on disk (fsynced) at least every second
+_DURABLE: dict[str, dict[str, Any]] = {
+    "csv": {"fsync_interval": 1.0},
+    "mcap": {"flush_interval": 1.0, "fsync": True},
+}
 #: fields the thesis console format prints
 _CONSOLE_FIELDS = ("dcm", "angles", "angles2")
 
@@ -230,7 +235,7 @@ def graph_text(
     """The record graph as YAML text (JSON, which is YAML), for the normal build path."""
     stages: dict[str, dict[str, Any]] = {}
     sinks: dict[str, dict[str, Any]] = {
-        "out": {"plugin": fmt, "inputs": ["serial"], "path": str(out)},
+        "out": {"plugin": fmt, "inputs": ["serial"], "path": str(out), **_DURABLE[fmt]},
         "status": {
             "plugin": RecordStatus.name,
             "inputs": ["serial"],
@@ -361,6 +366,14 @@ def _run(built: BuiltGraph, port: str, out: Path, quiet: bool) -> None:
     t0 = time.monotonic()
     try:
         run_graph(built, progress=None)
+    except BaseException:
+        kept = built.nodes["out"].stats().get("kept_in")
+        if kept:  # a failed recording (a full disk): say where what was received is
+            err(
+                f"imupipe: the recording failed; the {status.samples:,} samples received "
+                f"are kept in {kept} ({out} was not replaced)"
+            )
+        raise
     finally:
         for h in handlers:
             h.removeFilter(filt)

@@ -77,6 +77,6 @@ def write_json(path: Path, results: dict[str, dict]) -> None:
 
     data = {name: {k: clean(v) for k, v in r.items()} for name, r in results.items()}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.part")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
+    from imupipe import outputs
+
+    outputs.write_bytes(path, (json.dumps(data, indent=2) + "\n").encode())

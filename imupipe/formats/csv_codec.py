@@ -37,6 +37,14 @@ from imupipe.pipeline.schema import (
 )
 
 TIME_COLUMN = "t_ns"
+
+#: Limits on a CSV (docs/reliability.md): an IMU log's line is well under 1 kB.
+MAX_LINE = 1 << 20  # bytes in one line (the header too)
+MAX_COLUMNS = 4096
+#: a .csv.gz may expand this many times its compressed size (CSV of numbers: 3-10x;
+#: a "gzip bomb" of one repeated byte: 1000x) once past GZIP_FREE bytes
+GZIP_MAX_RATIO = 100
+GZIP_FREE = 64 << 20
 _HEADER_CELL = re.compile(r"^(?P<name>.*?)\s*(?:\[(?P<unit>[^\]]*)\])?\s*$")
 _INT_TEXT = re.compile(r"^[+-]?\d+$")
 _PATTERNS: tuple[tuple[str, ...], ...] = (
@@ -227,7 +235,10 @@ class ChunkParser:
         present = np.ones((n, self.width), bool)
         for i, line in enumerate(lines):
             lineno = first_line + i
-            cells = next(csv.reader([line], delimiter=self.delimiter))
+            try:
+                cells = next(csv.reader([line], delimiter=self.delimiter))
+            except csv.Error as exc:
+                raise DataError(f"{self.path}:{lineno}: not a CSV line ({exc})") from None
             if len(cells) != self.width:
                 raise DataError(
                     f"{self.path}:{lineno}: expected {self.width} columns, got {len(cells)}"
@@ -255,7 +266,7 @@ class ChunkParser:
 BLOCK_BYTES = 1 << 20
 
 
-def iter_blocks(handle, first_line: int, block_bytes: int = BLOCK_BYTES):
+def iter_blocks(handle, first_line: int, block_bytes: int = BLOCK_BYTES, name: str = ""):
     """Yield ``(data, first line number, line count, unterminated)`` from a binary file
     handle positioned at a line start: ``data`` is whole lines (each ending in
     ``\\n``), about ``block_bytes`` of them; the last block holds whatever follows the
@@ -270,6 +281,11 @@ def iter_blocks(handle, first_line: int, block_bytes: int = BLOCK_BYTES):
         cut = data.rfind(b"\n") + 1
         if cut == 0:
             rest = data
+            if len(rest) > MAX_LINE:
+                raise DataError(
+                    f"{name or 'the CSV'}:{lineno}: a line longer than {MAX_LINE:,} bytes "
+                    "(not a CSV of samples?)"
+                )
             continue
         rest = data[cut:]
         block = data[:cut] if cut < len(data) else data
@@ -487,30 +503,103 @@ def _slow_row(batch: Batch, schema: Schema, i: int) -> str:
     return ",".join(cells)
 
 
+class _BoundedGzip(gzip.GzipFile):
+    """A ``.gz`` reader that stops a decompression bomb: past :data:`GZIP_FREE` bytes
+    out, more than :data:`GZIP_MAX_RATIO` times the compressed bytes read is an error."""
+
+    def __init__(self, path: Path):
+        self._raw = path.open("rb")
+        self._name = str(path)
+        super().__init__(fileobj=self._raw, mode="rb")
+
+    def _check(self) -> None:
+        out = self.tell()
+        if out > GZIP_FREE:
+            used = max(self._raw.tell(), 1)
+            if out > used * GZIP_MAX_RATIO:
+                raise DataError(
+                    f"{self._name}: decompresses to more than {GZIP_MAX_RATIO} times its "
+                    f"size ({out:,} bytes from {used:,}); refused as a gzip bomb"
+                )
+
+    def read(self, size=-1):
+        if size is None or size < 0:
+            size = BLOCK_BYTES  # never the whole stream at once
+        data = super().read(size)
+        self._check()
+        return data
+
+    def read1(self, size=-1):
+        data = super().read1(BLOCK_BYTES if size is None or size < 0 else size)
+        self._check()
+        return data
+
+    def readline(self, size=-1):
+        data = super().readline(MAX_LINE + 1 if size is None or size < 0 else size)
+        self._check()
+        return data
+
+    def readinto(self, b):
+        n = super().readinto(b)
+        self._check()
+        return n
+
+    def close(self) -> None:
+        try:
+            super().close()
+        finally:
+            self._raw.close()
+
+
 def open_bytes(path: Path):
-    """The file for binary reading; ``.gz`` files are decompressed on the fly."""
-    return gzip.open(path, "rb") if path.suffix == ".gz" else path.open("rb")
+    """The file for binary reading; ``.gz`` files are decompressed on the fly (bounded)."""
+    return _BoundedGzip(path) if path.suffix == ".gz" else path.open("rb")
 
 
 def open_text(path: Path):
     """The file as UTF-8 text (a BOM is dropped, newlines kept); ``.gz`` decompressed."""
-    if path.suffix == ".gz":
-        return gzip.open(path, "rt", newline="", encoding="utf-8-sig")
-    return path.open(newline="", encoding="utf-8-sig")
+    return io.TextIOWrapper(open_bytes(path), encoding="utf-8-sig", newline="")
+
+
+def _bounded_line(fh, path: Path, lineno: int) -> bytes:
+    line = fh.readline(MAX_LINE + 1)
+    if len(line) > MAX_LINE:
+        raise DataError(
+            f"{path}:{lineno}: a line longer than {MAX_LINE:,} bytes (not a CSV of samples?)"
+        )
+    return line
 
 
 def read_header(path: Path, delimiter: str = ",") -> tuple[list[str], list[list[str]]]:
-    """The header row and up to 200 following rows (for dtype sniffing)."""
-    with open_text(path) as fh:
-        reader = csv.reader(fh, delimiter=delimiter)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise DataError(f"{path}: the file is empty (no header row)") from None
-        sample = []
-        for row in reader:
-            if row:
-                sample.append(row)
-            if len(sample) >= 200:
+    """The header row and up to 200 following rows (for dtype sniffing), each line
+    bounded (:data:`MAX_LINE`, :data:`MAX_COLUMNS`) before it is split."""
+    lines: list[bytes] = []
+    with open_bytes(path) as fh:
+        head = _bounded_line(fh, path, 1)
+        if not head:
+            raise DataError(f"{path}: the file is empty (no header row)")
+        if head.count(delimiter.encode()) >= MAX_COLUMNS:
+            raise DataError(
+                f"{path}:1: the header has more than {MAX_COLUMNS:,} columns (not a CSV of "
+                "samples?)"
+            )
+        lineno = 1
+        while len(lines) < 200:
+            lineno += 1
+            line = _bounded_line(fh, path, lineno)
+            if not line:
                 break
+            if line.strip():
+                lines.append(line)
+    try:
+        text = [b.decode("utf-8") for b in (head.removeprefix(b"\xef\xbb\xbf"), *lines)]
+    except UnicodeDecodeError as exc:
+        raise DataError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    try:
+        rows = list(csv.reader(text, delimiter=delimiter))
+    except csv.Error as exc:
+        raise DataError(f"{path}: not a CSV file ({exc})") from None
+    header, sample = rows[0], [r for r in rows[1:] if r]
+    if len(header) > MAX_COLUMNS:
+        raise DataError(f"{path}:1: the header has more than {MAX_COLUMNS:,} columns")
     return header, sample

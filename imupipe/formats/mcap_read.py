@@ -649,6 +649,21 @@ class McapScan:
                 return self._summary
             f.seek(self._origin + start)
             blob = f.read(stop - start)
+            if footer["summary_crc"] and self._validate_crc:
+                # the CRC covers the summary and summary offset sections and the
+                # footer up to its CRC field
+                rest_len = self.file_size - tail_len - stop
+                crc = zlib.crc32(blob)
+                if rest_len > 256 << 20:
+                    return self._summary
+                crc = zlib.crc32(f.read(rest_len), crc) if rest_len else crc
+                crc = zlib.crc32(tail[: 1 + 8 + 16], crc)
+                if crc != footer["summary_crc"]:
+                    self._problem(
+                        "the summary section fails its CRC; ignored it (the data section "
+                        "was read on its own)"
+                    )
+                    return self._summary
             schemas: dict[int, Schema] = {}
             channels: dict[int, Channel] = {}
             chunk_index: dict[int, dict[str, Any]] = {}

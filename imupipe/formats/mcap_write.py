@@ -16,21 +16,23 @@ tests.
 
 Durability and atomic output:
 
-- Data goes to ``<path>.part`` in the same folder. :meth:`McapLogWriter.close` writes
-  the summary and footer and renames it to ``<path>`` (atomic ``os.replace``), so
-  ``<path>`` only ever holds complete files.
+- Data goes to a fresh temporary file ``.<name>.<random>.part`` in the same folder
+  (:mod:`imupipe.outputs`: ``O_EXCL``, no symlink followed, a leftover of an earlier
+  crash is kept and reported); it is ``temp_path`` below. :meth:`McapLogWriter.close`
+  writes the summary and footer and renames it to ``<path>`` (atomic ``os.replace``),
+  so ``<path>`` only ever holds complete files.
 - A chunk is closed and the file flushed whenever ``chunk_size`` bytes (uncompressed)
   are pending, or at the first write after ``flush_interval_s`` seconds, or on
   :meth:`flush`. Schemas and channels are written to the data section as they are
-  registered. So a crash (kill, power loss with ``fsync=True``) leaves ``<path>.part``
+  registered. So a crash (kill, power loss with ``fsync=True``) leaves ``temp_path``
   holding every closed chunk: a valid MCAP prefix without summary that a recovering
   reader (imupipe's, ``mcap recover``) reads completely. Such a crash loses at most
   the last ``flush_interval_s`` seconds.
 - An exception inside ``with McapLogWriter(...)`` (including Ctrl-C) still finishes
   the file with everything written so far and renames it: the result is a complete,
   indexed MCAP that is just shorter. Only if the exception interrupted a write to the
-  file itself (so the byte stream may be torn) is the file left as ``<path>.part``
-  without summary. :meth:`abort` also leaves ``<path>.part`` (``keep=False``
+  file itself (so the byte stream may be torn) is the file left as ``temp_path``
+  without summary. :meth:`abort` also leaves ``temp_path`` (``keep=False``
   deletes it).
 
 Threads. With ``background=True`` (the default) a closed chunk is compressed, checked
@@ -73,6 +75,7 @@ from mcap.records import (
 )
 from mcap.writer import CompressionType
 
+from imupipe import outputs
 from imupipe.formats import msgs
 from imupipe.formats import ros_codec as rc
 
@@ -141,7 +144,8 @@ class McapLogWriter:
     other topic needs :meth:`add_channel` first.
 
     Args:
-        path: output file (written as ``<path>.part`` until :meth:`close`).
+        path: output file (written as ``temp_path``, ``.<name>.<random>.part``, until
+            :meth:`close`).
         chunk_size: uncompressed bytes per chunk (default 1 MiB, as mcap's writer).
         compression: ``"zstd"`` (default), ``"lz4"``, ``"none"`` or a
             ``mcap.writer.CompressionType``.
@@ -151,7 +155,8 @@ class McapLogWriter:
             after this many seconds (``None``: only when a chunk is full).
         fsync: ``os.fsync`` after each flush (survives power loss, costs latency).
         background: compress and write chunks on a background thread (see Threads).
-        overwrite: replace an existing ``path`` (and a stale ``<path>.part``).
+        overwrite: replace an existing ``path`` (a stale temporary file is never
+            touched).
         library: the header's library string.
     """
 
@@ -170,7 +175,7 @@ class McapLogWriter:
         background: bool = True,
     ) -> None:
         self.path = Path(path)
-        self.temp_path = self.path.with_name(self.path.name + ".part")
+        self.temp_path: Path | None = None  # created by open()
         if chunk_size <= 0:
             raise ValueError("chunk_size must be positive")
         self.chunk_size = int(chunk_size)
@@ -212,16 +217,15 @@ class McapLogWriter:
     # ------------------------------------------------------------------ lifecycle
 
     def open(self) -> McapLogWriter:
-        """Create ``<path>.part`` and write the MCAP header (done on first use)."""
+        """Create the temporary file and write the MCAP header (done on first use)."""
         if self._f is not None:
             return self
         if self._closed:
             raise ValueError(f"{self.path}: writer is closed")
-        if not self.overwrite:
-            for p in (self.path, self.temp_path):
-                if p.exists():
-                    raise FileExistsError(f"{p} exists already")
-        self._f = open(self.temp_path, "wb")  # noqa: SIM115 - closed in close()/abort()
+        if not self.overwrite and self.path.exists():
+            raise FileExistsError(f"{self.path} exists already")
+        outputs.warn_leftovers(self.path)
+        self._f, self.temp_path = outputs.open_temp(self.path, buffering=-1)
         if self.background:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"mcap {self.path.name}")
         b = RecordBuilder()
@@ -264,11 +268,12 @@ class McapLogWriter:
         self._f.close()
         self._f = None
         self._closed = True
-        os.replace(self.temp_path, self.path)
+        assert self.temp_path is not None
+        outputs.commit(self.temp_path, self.path)
         return self.path
 
     def abort(self, *, keep: bool = True) -> None:
-        """Stop without summary: keep ``<path>.part`` (all closed chunks) or delete it."""
+        """Stop without summary: keep ``temp_path`` (all closed chunks) or delete it."""
         with contextlib.suppress(BaseException):  # already failing: the file is what it is
             self._drain()
         self._stop_pool()
@@ -280,8 +285,8 @@ class McapLogWriter:
                 self._f.close()
                 self._f = None
         self._closed = True
-        if not keep:
-            self.temp_path.unlink(missing_ok=True)
+        if not keep and self.temp_path is not None:
+            outputs.discard(self.temp_path)
 
     # ----------------------------------------------------------------- registration
 

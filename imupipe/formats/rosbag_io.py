@@ -14,9 +14,11 @@ ROS 2 RIHS01), when the bag has one, matches imupipe's definition of the type.
 
 Writing (:class:`BagWriter`) registers connections with imupipe's message definitions
 (ROS 1: definition text with dependencies + md5sum; ROS 2: ``ros2msg`` text + RIHS01
-hash) and writes raw serialized bytes. Output is atomic: a ``.bag`` is written as
-``<path>.part`` and a ROS 2 bag inside ``<path>.part/`` and renamed on
-:meth:`BagWriter.close`; a ROS 2 bag is only complete once ``metadata.yaml`` exists.
+hash) and writes raw serialized bytes. Output is atomic: a ``.bag`` is written as a
+fresh temporary file ``.<name>.<random>.part`` and a ROS 2 bag inside a fresh
+temporary folder of that name (:mod:`imupipe.outputs`: never an existing name, never
+through a symlink, a crash's leftover kept), and renamed on :meth:`BagWriter.close`;
+a ROS 2 bag is only complete once ``metadata.yaml`` exists.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from rosbags.rosbag2 import Reader as Reader2
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys.msg import normalize_msgtype
 
+from imupipe import outputs
 from imupipe.formats import msgs
 from imupipe.formats import ros_codec as rc
 
@@ -596,12 +599,8 @@ class BagWriter:
         self.version = version
         self.overwrite = overwrite
         self.chunk_size = int(chunk_size)
-        if self.kind == "ros1":
-            self._temp = self.path.with_name(self.path.name + ".part")
-            self._out = self._temp
-        else:
-            self._temp = self.path.with_name(self.path.name + ".part")
-            self._out = self._temp / self.path.name
+        self._temp: Path | None = None  # created by open()
+        self._out: Path | None = None
         self._writer: Writer1 | Writer2 | None = None
         self._conns: dict[str, Any] = {}
         self._seq: dict[str, int] = {}
@@ -616,11 +615,11 @@ class BagWriter:
             raise ValueError(f"{self.path}: writer is closed")
         if self.path.exists() and not self.overwrite:
             raise FileExistsError(f"{self.path} exists already")
-        if self._temp.exists():
-            if self._temp.is_dir():
-                shutil.rmtree(self._temp)
-            else:
-                self._temp.unlink()
+        outputs.warn_leftovers(self.path)
+        # a fresh temporary folder: rosbags creates the file (ROS 1: exclusively) or the
+        # bag folder inside it, so nothing outside can be followed or overwritten
+        self._temp = outputs.create_temp_dir(self.path)
+        self._out = self._temp / self.path.name
         if self.kind == "ros1":
             w1 = Writer1(self._out)
             w1.chunk_threshold = self.chunk_size
@@ -631,7 +630,6 @@ class BagWriter:
                 w1.set_compression(fmt[self.compression])
             self._writer = w1
         else:
-            self._temp.mkdir(parents=True)
             plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
             w2 = Writer2(self._out, version=self.version, storage_plugin=plugin)
             if self.compression:
@@ -669,23 +667,25 @@ class BagWriter:
                 shutil.rmtree(self.path)
             elif self.kind == "ros2":
                 raise FileExistsError(f"{self.path} exists and is not a folder")
-        os.replace(self._out, self.path)
-        if self.kind == "ros2":
-            self._temp.rmdir()
+        assert self._out is not None and self._temp is not None
+        outputs.commit(self._out, self.path)
+        self._temp.rmdir()
         return self.path
 
     def abort(self, *, keep: bool = True) -> None:
-        """Stop without finishing; the partial output stays at ``<path>.part`` unless
-        ``keep`` is False."""
+        """Stop without finishing; the partial output stays in the temporary folder
+        (``temp_path``) unless ``keep`` is False."""
         if self._writer is not None:
             self._writer.abort()
             self._writer = None
         self._closed = True
-        if not keep:
-            if self._temp.is_dir():
-                shutil.rmtree(self._temp, ignore_errors=True)
-            else:
-                self._temp.unlink(missing_ok=True)
+        if not keep and self._temp is not None:
+            outputs.discard(self._temp)
+
+    @property
+    def temp_path(self) -> Path | None:
+        """Where the bag is being written (inside a fresh temporary folder)."""
+        return self._out
 
     def set_custom_data(self, key: str, value: str) -> None:
         """ROS 2: a ``custom_data`` entry of ``metadata.yaml``; ROS 1 bags have none

@@ -17,6 +17,7 @@ from pydantic import ValidationError
 
 from imupipe.errors import Diagnostic, GraphError, ImupipeError, SchemaMismatch
 from imupipe.pipeline.graph import GraphSpec, NodeSpec, suggestion
+from imupipe.pipeline.outputcheck import check_outputs
 from imupipe.pipeline.plugin import NodeContext, Plugin, Sink, Source, Stage
 from imupipe.pipeline.schema import Schema
 from imupipe.registry import Registry, load_registry
@@ -89,6 +90,7 @@ def build_graph(spec: GraphSpec, registry: Registry | None = None) -> BuiltGraph
     order = _topological_order(spec, cyclic)
     schemas = _negotiate(spec, nodes, order, edges_ok, problems)
     _check_overwrites(spec, nodes, problems)
+    check_outputs(spec, nodes, problems)  # graph file, other sinks, folders, devices
 
     if problems:
         for node in nodes.values():

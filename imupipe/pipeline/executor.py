@@ -82,14 +82,17 @@ class Executor:
         except BaseException as exc:
             error = exc
         finally:
-            close_error = self._close(discard=error is not None and self.discard_on_error)
+            failed = error is not None or (report.interrupted and self.discard_on_error)
+            close_error = self._close(
+                discard=failed and self.discard_on_error, keep_only=error is not None
+            )
             if self.progress is not None:
                 self.progress.close()
             report.seconds = time.perf_counter() - start
             report.node_stats = {i: s for i, n in self.graph.nodes.items() if (s := n.stats())}
         failure = error or close_error
         if failure is None and report.interrupted:
-            failure = Interrupted("interrupted; every sink was flushed and closed")
+            failure = _interrupted(self.discard_on_error)
         if failure is not None:
             with contextlib.suppress(AttributeError):
                 failure.report = report  # the counters still matter after a failure
@@ -147,14 +150,16 @@ class Executor:
         except Exception as exc:
             raise NodeError(node_id, exc) from exc
 
-    def _close(self, *, discard: bool = False) -> BaseException | None:
+    def _close(self, *, discard: bool = False, keep_only: bool = False) -> BaseException | None:
         """Close every sink first (flush and finalise), then the other nodes.
 
         ``close`` is called on every node exactly once, even on nodes whose
         ``open`` never ran, so it must be safe in that state. With ``discard``
-        (a failed run of a job that must be all-or-nothing, like ``convert``)
-        sinks get ``abort()`` instead. The first error is kept and re-raised
-        after everything was closed.
+        (a failed or interrupted run of a job that must be all-or-nothing, like
+        ``convert``) sinks get ``abort()`` instead; with ``keep_only`` (a failed
+        run) ``fail()``: what was written stays under the temporary name and an
+        earlier output under the final name is not replaced. The first error is kept
+        and re-raised after everything was closed.
         """
         first: BaseException | None = None
         sinks = self.graph.sinks()
@@ -163,6 +168,8 @@ class Executor:
             try:
                 if discard and node_id in sinks:
                     sinks[node_id].abort()
+                elif keep_only and node_id in sinks:
+                    sinks[node_id].fail()
                 else:
                     node.close()
             except BaseException as exc:
@@ -172,6 +179,16 @@ class Executor:
         return first
 
 
+def _interrupted(discarded: bool) -> Interrupted:
+    """The error of an interrupted run, with the signal's exit code (128 + n)."""
+    from imupipe import signals
+
+    done = "the output was discarded" if discarded else "every sink was flushed and closed"
+    exc = Interrupted(f"interrupted by {signals.name()}; {done}")
+    exc.exit_code = signals.exit_code()
+    return exc
+
+
 def run_graph(
     graph: BuiltGraph,
     *,
@@ -179,8 +196,10 @@ def run_graph(
     progress: Progress | None = None,
     discard_on_error: bool = False,
 ) -> RunReport:
-    """Run ``graph``. On an error, sinks keep what they wrote (a live recording must not
-    lose data) unless ``discard_on_error``; on Ctrl-C they always keep it."""
+    """Run ``graph``. On an error, sinks keep what they wrote under its temporary name (a
+    live recording must not lose data; an earlier output is not replaced) unless
+    ``discard_on_error``; on Ctrl-C (SIGTERM, SIGHUP) they finish their outputs, unless
+    ``discard_on_error`` (all or nothing, like ``convert``)."""
     return Executor(
         graph, batch_size=batch_size, progress=progress, discard_on_error=discard_on_error
     ).run()

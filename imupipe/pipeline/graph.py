@@ -91,17 +91,54 @@ def suggestion(word: str, options: list[str]) -> str:
 def load_graph(path: str | Path, overrides: list[str] | None = None) -> GraphSpec:
     """Parse a graph file; raise :class:`GraphError` listing every structural problem."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise GraphError(
-            [Diagnostic(str(path), 0, 0, f"cannot read graph: {exc.strerror}")]
-        ) from exc
+    text = read_graph_text(path)
     spec, problems = parse_graph(text, str(path), path.resolve().parent)
     problems += apply_overrides(spec, overrides or [])
     if problems:
         raise GraphError(sorted(problems, key=lambda d: (d.line, d.column)))
     return spec
+
+
+_BOMS = (
+    (b"\x00\x00\xfe\xff", "UTF-32"),
+    (b"\xff\xfe\x00\x00", "UTF-32"),
+    (b"\xfe\xff", "UTF-16"),
+    (b"\xff\xfe", "UTF-16"),
+)
+
+
+def read_graph_text(path: Path) -> str:
+    """The graph file as text: UTF-8 (a BOM is allowed), at most ``MAX_TEXT`` bytes;
+    anything else is a one-line, positioned :class:`GraphError`."""
+    from imupipe.pipeline.yamlpos import MAX_TEXT
+
+    def fail(message: str, line: int = 0, column: int = 0):
+        return GraphError([Diagnostic(str(path), line, column, message)])
+
+    try:
+        if path.is_dir():
+            raise fail("cannot read graph: it is a folder")
+        with path.open("rb") as fh:
+            data = fh.read(MAX_TEXT + 1)
+    except OSError as exc:
+        raise fail(f"cannot read graph: {exc.strerror or exc}") from None
+    if len(data) > MAX_TEXT:
+        raise fail(f"the graph file is larger than {MAX_TEXT:,} bytes; a graph is a few kB")
+    for bom, name in _BOMS:
+        if data.startswith(bom):
+            raise fail(f"the graph file is {name}; save it as UTF-8")
+    if b"\x00" in data[:4096]:
+        raise fail("the graph file is binary, or UTF-16 without a BOM; save it as UTF-8")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        column = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
+        raise fail(
+            f"not UTF-8 text (byte {data[exc.start]:#04x}); save the graph as UTF-8",
+            line,
+            column,
+        ) from None
 
 
 def parse_graph(text: str, file: str, base_dir: Path) -> tuple[GraphSpec, list[Diagnostic]]:

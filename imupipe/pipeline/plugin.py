@@ -160,3 +160,9 @@ class Sink(Plugin):
         """The run failed and its output must not appear (``imupipe convert``): drop
         what was written. Default: keep it, like ``close``."""
         self.close()
+
+    def fail(self) -> None:
+        """The run failed (``imupipe run``/``record``): finish without replacing an
+        earlier output under the final name; keep what was written under the temporary
+        name and say where (docs/reliability.md). Default: ``close``."""
+        self.close()

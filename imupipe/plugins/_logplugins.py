@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from imupipe import outputs
 from imupipe.formats import log_streams as ls
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.plugin import Sink, Source
@@ -113,5 +114,17 @@ class LogSink(Sink):
             w, self._w = self._w, None
             w.abort(keep=False)
 
+    def fail(self) -> None:
+        """A failed run: the earlier output stays; what was written is kept (and said)."""
+        if self._w is not None:
+            w, self._w = self._w, None
+            w.abort(keep=bool(self.rows))  # nothing written: nothing worth keeping
+            if self.rows and w.temp_path is not None:
+                what = f"{self.rows:,} rows"
+                self.kept = outputs.kept(w.temp_path, self.path, self.ctx.log, what)
+
     def stats(self) -> dict[str, Any]:
-        return {"rows": self.rows, "path": str(self.path)}
+        out: dict[str, Any] = {"rows": self.rows, "path": str(self.path)}
+        if getattr(self, "kept", None) is not None:
+            out["kept_in"] = str(self.kept)
+        return out

@@ -5,8 +5,8 @@ from __future__ import annotations
 import contextlib
 import os
 import queue
-import tempfile
 import threading
+import time
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Literal
@@ -14,6 +14,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field as ParamField
 
+from imupipe import outputs
 from imupipe.algorithm.dcm import auto_backend
 from imupipe.errors import DataError, SchemaMismatch
 from imupipe.formats.csv_codec import (
@@ -161,7 +162,7 @@ class CsvSource(Source):
             if b"\r" in head.removesuffix(b"\r\n"):  # old Mac line ends (CR only)
                 yield from self._batches_by_line(layout, parser, batch_size)
                 return
-            for data, first, lines, unterminated in iter_blocks(fh, 2):
+            for data, first, lines, unterminated in iter_blocks(fh, 2, name=str(self.path)):
                 if unterminated:
                     parts = self._last_line(parser, data, first)
                 else:
@@ -295,10 +296,22 @@ class CsvSinkParams(Params):
     fields: list[str] | None = ParamField(
         None, description="fields to write, in this order (default: all)"
     )
+    fsync_interval: float | None = ParamField(
+        None,
+        gt=0,
+        description="seconds between fsyncs of the file being written (a live recording: "
+        "a crash or power loss loses at most this much; default: only at the end)",
+    )
 
 
 class AtomicFile:
-    """Write to a temporary file beside ``path``; rename it into place on commit.
+    """Write to a fresh temporary file beside ``path``; rename it into place on commit.
+
+    The temporary file comes from :mod:`imupipe.outputs` (random name, ``O_EXCL``, no
+    symlink followed); a leftover of an earlier crash is reported and kept. With
+    ``fsync_interval`` (a live recording) the file is flushed and fsynced that often,
+    so a crash or power loss loses at most that much. :meth:`keep` (a failed run)
+    leaves the temporary file, with everything written, and the final name untouched.
 
     :meth:`write` hands the bytes to a writer thread (the system call releases the GIL,
     so writing overlaps the next batch's work), or a function that makes them, which the
@@ -310,12 +323,14 @@ class AtomicFile:
 
     QUEUE_CHUNKS = 4
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, *, fsync_interval: float | None = None, log=None):
         self.path = path
+        self.log = log
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
-        self.tmp = Path(tmp)
-        self.handle = os.fdopen(fd, "wb", buffering=1 << 20)
+        outputs.warn_leftovers(path, log)
+        self.handle, self.tmp = outputs.open_temp(path)
+        self.fsync_interval = fsync_interval
+        self._last_sync = time.monotonic()
         self._queue: queue.Queue | None = None
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
@@ -338,6 +353,12 @@ class AtomicFile:
             if self._error is None:
                 try:
                     self.handle.write(data() if callable(data) else data)
+                    if self.fsync_interval is not None:
+                        now = time.monotonic()
+                        if now - self._last_sync >= self.fsync_interval:
+                            self._last_sync = now
+                            self.handle.flush()
+                            os.fsync(self.handle.fileno())
                 except BaseException as exc:  # reported by the next write() or commit()
                     self._error = exc
 
@@ -356,19 +377,27 @@ class AtomicFile:
             self.handle.flush()
             os.fsync(self.handle.fileno())
         except BaseException:
-            self.discard()
+            self.keep()  # a failed write (a full disk): what was written stays
             raise
         self.handle.close()
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(self.tmp, 0o666 & ~umask)  # mkstemp makes it private (0600)
-        os.replace(self.tmp, self.path)
+        outputs.commit(self.tmp, self.path)
+
+    def keep(self, what: str = "") -> Path:
+        """Stop; leave what was written in the temporary file (said on the log)."""
+        self._stop()
+        with contextlib.suppress(OSError):
+            self.handle.flush()
+        with contextlib.suppress(OSError):
+            os.fsync(self.handle.fileno())
+        with contextlib.suppress(OSError):
+            self.handle.close()
+        return outputs.kept(self.tmp, self.path, self.log, what)
 
     def discard(self) -> None:
         self._stop()
         with contextlib.suppress(OSError):
             self.handle.close()
-        self.tmp.unlink(missing_ok=True)
+        outputs.discard(self.tmp)
 
 
 class CsvSink(Sink):
@@ -382,6 +411,7 @@ class CsvSink(Sink):
         self.path = Path(params.path)
         self._out: AtomicFile | None = None
         self.rows = 0
+        self.kept: Path | None = None
 
     def output_paths(self) -> list[Path]:
         return [self.path]
@@ -399,7 +429,9 @@ class CsvSink(Sink):
         self.schema_out = schema
 
     def open(self) -> None:
-        self._out = AtomicFile(self.path)
+        self._out = AtomicFile(
+            self.path, fsync_interval=self.params.fsync_interval, log=self.ctx.log
+        )
         self._out.write(header_line(self.schema_out).encode())
 
     def write(self, batch: Batch, input_id: str) -> None:
@@ -413,7 +445,19 @@ class CsvSink(Sink):
     def close(self) -> None:
         if self._out is not None:
             out, self._out = self._out, None
-            out.commit()
+            try:
+                out.commit()
+            except BaseException:
+                self.kept = out.tmp
+                raise
+
+    def fail(self) -> None:
+        if self._out is not None:
+            out, self._out = self._out, None
+            if not self.rows:  # nothing but the header: nothing worth keeping
+                out.discard()
+                return
+            self.kept = out.keep(f"{self.rows:,} rows")
 
     def abort(self) -> None:
         if self._out is not None:
@@ -421,7 +465,10 @@ class CsvSink(Sink):
             out.discard()
 
     def stats(self) -> dict:
-        return {"rows": self.rows, "path": str(self.path)}
+        out = {"rows": self.rows, "path": str(self.path)}
+        if self.kept is not None:
+            out["kept_in"] = str(self.kept)
+        return out
 
 
 @hookimpl

@@ -261,6 +261,9 @@ class McapSinkParams(ls.LogSinkParams):
         description="close the chunk and flush the file every this many seconds (a live "
         "recording that crashes loses at most this much); null: only when a chunk is full",
     )
+    fsync: bool = ParamField(
+        False, description="fsync the file at every flush (survives a power loss too)"
+    )
 
 
 class McapSink(LogSink):
@@ -269,7 +272,7 @@ class McapSink(LogSink):
     /imu/data_raw (/imu/data with orientation when there is a dcm); mag to /imu/mag;
     temp to /imu/temperature; dcm/angles/angles2 to /imupipe/attitude. header.stamp and
     publish time are t_ns; the log time is t_host_ns when the stream has it. The file
-    is written as <path>.part and renamed when complete."""
+    is written under a temporary name and renamed when complete."""
 
     name = "mcap"
     summary = "Write MCAP (ROS 2 profile: sensor_msgs + imupipe_msgs topics)"
@@ -287,6 +290,7 @@ class McapSink(LogSink):
             chunk_size=p.chunk_size,
             compression=p.compression,
             flush_interval_s=p.flush_interval,
+            fsync=p.fsync,
             overwrite=True,
         )
         w.open()

@@ -179,7 +179,7 @@ class RosbagSink(LogSink):
     """Writes a ROS 1 .bag or a ROS 2 bag folder with the topics of interfaces.md §5
     (the same as the mcap sink), ROS 1 / ROS 2 message definitions embedded. The bag
     time is t_host_ns when the stream has it, else t_ns; header stamps are t_ns. The
-    output appears only when complete (written as <path>.part, then renamed)."""
+    output appears only when complete (written under a temporary name, then renamed)."""
 
     name = "rosbag"
     summary = "Write a ROS 1 .bag or a ROS 2 bag folder (sqlite3 or mcap storage)"
@@ -195,6 +195,7 @@ class RosbagSink(LogSink):
         if self.kind == "ros2" and comp in ("lz4", "bz2"):
             raise ParamError("compression", f"ROS 2 bags compress with zstd, not {comp}")
         self.compression = "default" if comp is None else (None if comp == "none" else comp)
+        self.folder_output = self.kind == "ros2"  # a ROS 2 bag is a folder
         if self.path.is_dir():
             if self.kind == "ros1":
                 raise ParamError("path", f"{self.path} is a folder, not a .bag file")

@@ -71,7 +71,7 @@ def typestore_from_schemas(summary):
 
 def test_summary_statistics_and_indexes(tmp_path, streams):
     path = write_all(tmp_path / "log.mcap", streams, chunk_size=64 * 1024)
-    assert not (tmp_path / "log.mcap.part").exists()
+    assert not list(tmp_path.glob(".*.part"))
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
         header = reader.get_header()
@@ -374,4 +374,4 @@ def test_an_error_on_the_background_thread_reaches_the_caller(tmp_path, streams)
         w.close()
     w.abort()
     assert not (tmp_path / "x.mcap").exists()  # never renamed into place
-    assert (tmp_path / "x.mcap.part").exists()
+    assert w.temp_path is not None and w.temp_path.exists()  # kept, not renamed

@@ -84,7 +84,7 @@ def cat(batches, name):
 def test_round_trip(tmp_path, streams, name, kw):
     t, phys, _units, raw = streams
     path = write_bag(tmp_path / name, streams, **kw)
-    assert not path.with_name(path.name + ".part").exists()
+    assert not list(path.parent.glob(".*.part"))
     kind = "ros1" if name.endswith(".bag") else "ros2"
     assert bag_kind(path) == kind
     topics = bag_topics(path)
@@ -196,7 +196,7 @@ def test_ros1_unindexed_and_truncated(tmp_path, streams):
     w = BagWriter(path, chunk_size=50_000)
     w.write_fields("/imu/temperature", t, {"temp": np.arange(5000.0)})
     w.abort()  # rosbags writes the chunks but no index
-    part = path.with_name("crash.bag.part")
+    part = w.temp_path
     assert not path.exists() and part.exists()
     with Ros1BagReader(part) as r:
         assert not r.indexed
@@ -245,7 +245,7 @@ def test_writer_atomic_and_overwrite(tmp_path):
         w.write_fields("/imu/temperature", [1, 2], {"temp": [1.0, 2.0]})
         assert not path.exists()
         w.close()
-        assert path.exists() and not path.with_name(name + ".part").exists()
+        assert path.exists() and not list(tmp_path.glob(".*.part"))
         with pytest.raises(FileExistsError):
             BagWriter(path, **kw).open()
         with BagWriter(path, overwrite=True, **kw) as w2:

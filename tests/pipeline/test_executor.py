@@ -87,9 +87,29 @@ def test_node_error_names_the_node_and_closes_sinks(tmp_path):
         run_graph(graph, batch_size=100)
     assert info.value.node_id == "bad"
     assert "node 'bad'" in str(info.value) and "boom" in str(info.value)
-    # The sink was closed: the first batch that got through is on disk, complete.
-    lines = (tmp_path / "out.csv").read_text().splitlines()
+    # The sink was closed: the first batch that got through is on disk, complete, but
+    # under the temporary name (a failed run never takes the final name).
+    assert not (tmp_path / "out.csv").exists()
+    (kept,) = tmp_path.glob(".out.csv.*.part")
+    assert graph.nodes["out"].stats()["kept_in"] == str(kept)
+    lines = kept.read_text().splitlines()
     assert len(lines) == 1 + 100
+
+
+def test_a_failed_run_never_replaces_the_earlier_output(tmp_path):
+    """docs/reliability.md: node error -> the earlier good file stays, byte for byte."""
+    text = """
+        imupipe: 1
+        sources: {imu: {plugin: memory, data: d}}
+        stages: {bad: {plugin: explode, inputs: [imu]}}
+        sinks: {out: {plugin: csv, inputs: [bad], path: out.csv}}
+        """
+    good = b"t_ns,accel_x [g]\n1,2\n" * 1000
+    (tmp_path / "out.csv").write_bytes(good)
+    graph = build_yaml(text, tmp_path, registry=REG, data={"d": make_batch(300)})
+    with pytest.raises(NodeError):
+        run_graph(graph, batch_size=100)
+    assert (tmp_path / "out.csv").read_bytes() == good
 
 
 class Interrupting(Source):

@@ -315,4 +315,6 @@ def test_a_formatting_error_on_the_writer_thread_reaches_commit(tmp_path):
     with pytest.raises(ValueError, match="cannot format"):
         out.commit()
     assert not (tmp_path / "o.csv").exists()
-    assert not list(tmp_path.glob(".*.part"))
+    # what was written before the failure is kept (a full disk must not lose a recording)
+    (kept,) = tmp_path.glob(".o.csv.*.part")
+    assert kept == out.tmp and kept.read_bytes() == b"header\n"

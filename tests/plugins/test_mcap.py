@@ -361,7 +361,7 @@ def test_live_sink_flushes_chunks_periodically(tmp_path):
         sink.write(batch.slice(0, 10), "imu")
         time.sleep(0.05)
         sink.write(batch.slice(10, 20), "imu")  # the flush interval has passed
-        part = path.with_name(path.name + ".part")
+        part = sink._w.temp_path
         assert part.exists() and not path.exists()
         scan = McapScan(part)
         got = sum(1 for _ in scan)
