@@ -150,10 +150,14 @@ def build_convert_graph(
     end: int | float | None = None,
     fields: list[str] | None = None,
     storage: str | None = None,
+    strict: bool = False,
 ) -> GraphSpec:
     spec = GraphSpec(file="imupipe convert", base_dir=Path.cwd())
+    src_params: dict = {"path": str(src)}
+    if strict:  # any loss the reader meets is an error: nothing is written
+        src_params["strict"] = True
     spec.nodes["input"] = NodeSpec(
-        "input", "source", NOWHERE, plugin=_SOURCE[src_fmt], params={"path": str(src)}
+        "input", "source", NOWHERE, plugin=_SOURCE[src_fmt], params=src_params
     )
     upstream = "input"
     if start is not None or end is not None:
@@ -209,6 +213,9 @@ def convert(
     ] = None,
     batch_size: Annotated[int, typer.Option(min=1, help="samples per batch")] = DEFAULT_BATCH_SIZE,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no summary on stderr")] = False,
+    strict: Annotated[
+        bool, typer.Option(help="turn any loss into exit 1 with nothing written")
+    ] = False,
 ) -> None:
     """Convert a log between csv, mcap, bag (ROS 1) and ros2 (ROS 2 bag folder).
 
@@ -237,6 +244,7 @@ def convert(
             end=_number(end, "--end"),
             fields=_parse_fields(fields),
             storage=storage,
+            strict=strict,
         )
         try:
             built = build_graph(spec)

@@ -275,6 +275,11 @@ class LogSourceParams(Params):
         description="emit the log (receive) time as field t_host_ns; default: when the "
         "stream had t_host_ns when it was written",
     )
+    strict: bool = ParamField(
+        False,
+        description="any loss (damaged chunks, undecodable messages, a truncated file, "
+        "dropped messages) is an error instead of a warning",
+    )
 
 
 class LogSinkParams(Params):
@@ -600,6 +605,43 @@ class StreamMerger:
         self.cut = 0
         self.rows = 0
         self.messages = {t.topic: 0 for t in plan.topics}
+        #: lost data (damaged chunks): per topic, (first, last) log times of the loss
+        self._lost: dict[str, list[tuple[int, int]]] = {t.topic: [] for t in plan.topics}
+        self.losses: list[tuple[tuple[str, ...], int | None, int | None, str]] = []
+        self.undecodable = 0
+        self._last_log = _NEG
+        #: any loss is an error (``--strict``), raised by :meth:`report`
+        self.strict = False
+        self.truncation: str | None = None  # what the reader said about a cut file
+
+    # -- losses
+
+    def lose(
+        self,
+        topics: Iterable[str] | None,
+        start: int | None,
+        end: int | None,
+        reason: str = "damaged",
+    ) -> None:
+        """Messages of ``topics`` (None: unknown, so every topic) with log times in
+        ``[start, end]`` were lost (unknown times: at this point of the file). A row
+        after the loss never takes a value of those topics from before it."""
+        names = [t for t in (topics if topics is not None else self.by_topic) if t in self._lost]
+        if topics is not None and not names:
+            return  # a topic we do not read
+        self._decode_pending()  # what arrived before the loss is placed first
+        a = self._last_log if start is None else int(start)
+        b = a if end is None else int(end)
+        for t in names:
+            self._lost[t].append((a, b))
+        self.losses.append((tuple(names), start, end, reason))
+
+    def _stale(self, topic: str, sample_log: np.ndarray, row_log: np.ndarray) -> np.ndarray:
+        """Rows whose joined sample of ``topic`` is older than a loss the row is after."""
+        bad = np.zeros(row_log.shape[0], bool)
+        for a, b in self._lost[topic]:
+            bad |= (row_log >= a) & (sample_log <= b)
+        return bad
 
     # -- input
 
@@ -637,6 +679,8 @@ class StreamMerger:
             times.clear()
             datas.clear()
             blocks.clear()
+            if len(part):
+                self._last_log = max(self._last_log, int(part.log.max()))
             self.messages[topic] += len(part)
             if self._released != _NEG:
                 fresh = part.t > self._released
@@ -656,10 +700,18 @@ class StreamMerger:
             self._queue[topic] = part
         self._n_raw = 0
 
-    def _decode(self, tr: TopicRead, times: list[int], datas: list[bytes]) -> _Part:
-        dec = rc.decode_msgtype(
-            tr.msgtype, datas, ros_version=tr.ros_version, fields=tuple(tr.fields)
-        )
+    def _decode(self, tr: TopicRead, times: Any, datas: Any) -> _Part:
+        try:
+            dec = rc.decode_msgtype(
+                tr.msgtype, datas, ros_version=tr.ros_version, fields=tuple(tr.fields)
+            )
+        except (ValueError, IndexError, KeyError, TypeError, OverflowError):
+            # some payload does not decode: drop those messages, one by one, and count
+            # them as lost (never decoded into values)
+            times, datas = self._decodable(tr, times, datas)
+            dec = rc.decode_msgtype(
+                tr.msgtype, datas, ros_version=tr.ros_version, fields=tuple(tr.fields)
+            )
         n = len(dec)
         cols: dict[str, np.ndarray] = {}
         ok: dict[str, np.ndarray] = {}
@@ -680,6 +732,21 @@ class StreamMerger:
         return _Part(
             np.asarray(dec.t_ns, np.int64), np.asarray(times, np.int64).reshape(n), cols, ok
         )
+
+    def _decodable(self, tr: TopicRead, times: Any, datas: Any) -> tuple[list[int], list]:
+        keep_t: list[int] = []
+        keep_d: list = []
+        for t, d in zip(np.asarray(times).tolist(), rc.as_payload_list(datas), strict=True):
+            try:
+                rc.decode_msgtype(tr.msgtype, [d], ros_version=tr.ros_version)
+            except (ValueError, IndexError, KeyError, TypeError, OverflowError):
+                self.undecodable += 1
+                self._lost[tr.topic].append((int(t), int(t)))
+                self.losses.append(((tr.topic,), int(t), int(t), "undecodable message"))
+                continue
+            keep_t.append(int(t))
+            keep_d.append(d)
+        return keep_t, keep_d
 
     # -- output
 
@@ -802,6 +869,8 @@ class StreamMerger:
             hit &= s.t[safe] == rows.t
         elif self.max_age is not None:
             hit &= rows.t - s.t[safe] <= self.max_age
+        if self._lost[tr.topic]:
+            hit &= ~self._stale(tr.topic, s.log[safe], rows.log)
         for name in tr.fields:
             columns[name] = s.cols[name][safe]
             present[name] = hit & s.ok[name][safe]
@@ -813,10 +882,44 @@ class StreamMerger:
             out["late_dropped"] = self.late
         if self.cut:
             out["cut_rows_dropped"] = self.cut
+        if self.losses:
+            out["damaged_dropped"] = len(self.losses)
+        return out
+
+    def loss_text(self) -> list[str]:
+        """One sentence per kind of loss: which topics, which time range."""
+        out = []
+        if self.losses:
+            by_topics: dict[tuple[str, ...], list] = {}
+            for topics, a, b, reason in self.losses:
+                by_topics.setdefault(topics, []).append((a, b, reason))
+            for topics, items in by_topics.items():
+                known = [(a, b) for a, b, _ in items if a is not None and b is not None]
+                counts: dict[str, int] = {}
+                for _, _, r in items:
+                    counts[r] = counts.get(r, 0) + 1
+                reasons = [f"{k} x {r}" for r, k in sorted(counts.items())]
+                when = (
+                    f"log times {min(a for a, _ in known)} .. {max(b for _, b in known)} ns"
+                    f" ({(max(b for _, b in known) - min(a for a, _ in known)) / 1e9:.3f} s)"
+                    if known
+                    else "an unknown time range"
+                )
+                if len(known) < len(items) and known:
+                    when += " and an unknown range"
+                out.append(
+                    f"dropped damaged data ({', '.join(reasons)}): "
+                    f"{', '.join(topics) or 'no topic read'} lost "
+                    f"over {when}; their fields are missing (not carried over) in the rows "
+                    "after the loss until a new message arrives"
+                )
         return out
 
     def report(self) -> None:
-        """Log what was dropped (call once at the end)."""
+        """Log what was dropped (call once at the end); with :attr:`strict`, any loss
+        is a :class:`DataError` (so that nothing is written)."""
+        for text in self.loss_text():
+            self.log.warning("%s", text)
         if self.late:
             self.log.warning(
                 "%d message%s arrived more than reorder_window (%g s) out of stamp order "
@@ -833,6 +936,18 @@ class StreamMerger:
                 "" if self.cut == 1 else "s",
                 self.plan.primary.topic,
             )
+        if self.strict:
+            what = []
+            if self.losses:
+                what.append(f"{len(self.losses)} damaged chunk(s) or message(s)")
+            if self.truncation:
+                what.append("a truncated file")
+            if self.late:
+                what.append(f"{self.late} out-of-order message(s)")
+            if self.cut:
+                what.append(f"{self.cut} sample(s) cut at the end")
+            if what:
+                raise DataError(f"--strict: data was lost ({', '.join(what)}); nothing written")
 
 
 def merge_messages(

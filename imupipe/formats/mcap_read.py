@@ -107,7 +107,15 @@ _U64 = struct.Struct("<Q")
 _BLOCK = 1 << 20  # read-ahead size of the top-level record buffer
 _PIECE = 64 << 20  # largest single read() on streams of unknown length
 _SKIP_THRESHOLD = 8 << 20  # records we do not need that are larger are skipped, not loaded
-DEFAULT_MAX_RECORD_SIZE = 2 << 30  # a record (or chunk) claiming more is treated as damage
+#: a record, or a chunk's uncompressed records, claiming more is treated as damage (real
+#: writers use 1-8 MiB chunks; the cap keeps a hostile file within ~300 MB of memory)
+DEFAULT_MAX_RECORD_SIZE = 64 << 20
+#: records other than messages (zero-length padding, unknown opcodes) allowed in one
+#: chunk before the rest of the chunk is given up (a flood of them would take minutes)
+MAX_OTHER_RECORDS = 100_000
+#: the array scan of a chunk needs ~4 bytes of index per byte of chunk: bigger chunks
+#: (rare, or hostile) are read message by message
+_BLOCKS_MAX_CHUNK = 16 << 20
 
 
 class McapError(ValueError):
@@ -400,6 +408,10 @@ class McapScan:
         self.chunks_skipped = 0
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, Schema] = {}
+        #: chunks whose messages were dropped (bad CRC, no decompression, ...): dicts of
+        #: offset, start/end (log times, None when unknown), topics (None: unknown),
+        #: reason
+        self.lost: list[dict[str, Any]] = []
 
         # channel id -> (Channel, Schema | None) for channels whose messages we yield
         self._targets: dict[int, tuple[Channel, Schema | None]] = {}
@@ -732,6 +744,7 @@ class McapScan:
             p = c._take(rlen)
         except (_Malformed, struct.error):
             self._problem(f"malformed Chunk record at byte {rec_off}; skipped")
+            self._lose(rec_off, None, None, "malformed")
             return None
         self.chunk_count += 1
         self.compressions[comp] = self.compressions.get(comp, 0) + 1
@@ -739,7 +752,11 @@ class McapScan:
             self.chunks_skipped += 1
             return None
         if usize > self._max_record:
-            self._problem(f"Chunk at byte {rec_off} claims {usize} uncompressed bytes; skipped")
+            self._problem(
+                f"Chunk at byte {rec_off} claims {usize:,} uncompressed bytes (the limit is "
+                f"{self._max_record:,}); skipped"
+            )
+            self._lose(rec_off, _start, _stop, "too large")
             return None
         try:
             if comp == "":
@@ -755,9 +772,11 @@ class McapScan:
                 data = lz4.frame.LZ4FrameDecompressor().decompress(src, max_length=usize + 1)
             else:
                 self._problem(f"Chunk at byte {rec_off} uses unsupported compression {comp!r}")
+                self._lose(rec_off, _start, _stop, "unsupported compression")
                 return None
         except Exception as e:  # zstd/lz4 raise their own error types
             self._problem(f"Chunk at byte {rec_off} does not decompress ({e}); skipped")
+            self._lose(rec_off, _start, _stop, "does not decompress")
             return None
         if len(data) != usize:
             self._problem(
@@ -771,8 +790,33 @@ class McapScan:
                     f"Chunk at byte {rec_off} fails its CRC (stored {crc:#010x}, "
                     f"computed {actual:#010x}); its messages were skipped"
                 )
+                self._lose(rec_off, _start, _stop, "CRC mismatch")
                 return None
+        elif self._validate_crc and len(data) != usize:
+            self._lose(rec_off, _start, _stop, "wrong size")
+            return None  # no CRC to trust the records of a chunk of the wrong size
         return data
+
+    def _lose(self, rec_off: int, start: int | None, stop: int | None, reason: str) -> None:
+        """Note a chunk whose messages were dropped: when and which topics (from the
+        summary's chunk index, if there is one)."""
+        topics: list[str] | None = None
+        ci = self._summary_lookup().get("chunks", {}).get(rec_off)
+        if ci is not None and ci["message_index_offsets"]:
+            known = self._summary_lookup().get("channels", {})
+            names = []
+            for cid in ci["message_index_offsets"]:
+                ch = self.channels.get(cid) or known.get(cid)
+                if ch is None:
+                    names = None
+                    break
+                names.append(ch.topic)
+            topics = sorted(set(names)) if names is not None else None
+        if start is not None and stop is not None and not (0 <= start <= stop):
+            start = stop = None  # the header itself is damaged
+        self.lost.append(
+            {"offset": rec_off, "start": start, "end": stop, "topics": topics, "reason": reason}
+        )
 
     def _partial_chunk_records(self, buf: bytes, body: int, avail_end: int, rec_off: int) -> bytes:
         """What can be decoded from a Chunk record cut short by the end of the file."""
@@ -801,7 +845,7 @@ class McapScan:
 
     def _chunk_messages(self, data: bytes, rec_off: int, partial: bool) -> Iterator[Any]:
         """Messages in the decompressed records of one chunk (the hot loop)."""
-        if self._blocks:
+        if self._blocks and len(data) <= _BLOCKS_MAX_CHUNK:
             yield from self._chunk_blocks(data, rec_off, partial)
             return
         n = len(data)
@@ -813,6 +857,7 @@ class McapScan:
         channels = self.channels
         new = _new_message
         M = McapMessage
+        other = 0
         try:
             while off + 31 <= n:
                 op, ln, cid, seq, lt, pt = unpack_msg(data, off)
@@ -832,6 +877,10 @@ class McapScan:
                     k += 1
                     yield new(M, (t[0], t[1], seq, lt, pt, data[off + 31 : end]))
                 else:
+                    other += 1
+                    if other > MAX_OTHER_RECORDS:
+                        self._flood(rec_off)
+                        return
                     self._inner_record(data, op, off + 9, end, rec_off)
                 off = end
             # tail: records shorter than a message header
@@ -840,6 +889,10 @@ class McapScan:
                 end = off + 9 + ln
                 if end > n:
                     break
+                other += 1
+                if other > MAX_OTHER_RECORDS:
+                    self._flood(rec_off)
+                    return
                 self._inner_record(data, op, off + 9, end, rec_off)
                 off = end
             if off != n and not partial:
@@ -865,9 +918,14 @@ class McapScan:
         # runs of one channel's messages; every other record is a run of its own
         key = np.where(cid[:k] >= 0, cid[:k], -1 - np.arange(k))
         cuts = [0, *(np.flatnonzero(key[1:] != key[:-1]) + 1).tolist(), k] if k else []
+        other = 0
         for a, b in itertools.pairwise(cuts):
             c = int(cid[a])
             if c < 0:
+                other += 1
+                if other > MAX_OTHER_RECORDS:
+                    self._flood(rec_off)
+                    return
                 self._inner_record(data, int(op[a]), int(body[a]), int(end[a]), rec_off)
                 continue
             t = self._targets.get(c)
@@ -886,6 +944,13 @@ class McapScan:
                 f"Chunk at byte {rec_off}: {len(data) - off} stray bytes at the end of its "
                 "records; ignored"
             )
+
+    def _flood(self, rec_off: int) -> None:
+        self._problem(
+            f"Chunk at byte {rec_off} holds more than {MAX_OTHER_RECORDS:,} records that are "
+            "not messages (damage or padding); gave up the rest of it"
+        )
+        self._lose(rec_off, None, None, "flooded with empty records")
 
     def _inner_record(self, data: bytes, op: int, body: int, end: int, rec_off: int) -> None:
         try:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import bz2
 import os
 import shutil
+import sqlite3
 import struct
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -149,6 +150,14 @@ class Ros1BagReader:
         self._conns: dict[int, Ros1Connection] = {}
         self._chunks: list[_ChunkInfo] = []
         self.indexed = False
+        #: the file ends early (a crashed or copied-while-recording bag): where the last
+        #: complete record ends, and why
+        self.truncated = False
+        self.truncated_at: int | None = None
+        self.truncation = ""
+        self.file_size = 0
+        #: chunks whose messages could not be read: (start, end, connection ids, reason)
+        self.lost: list[tuple[int, int, tuple[int, ...], str]] = []
 
     def __enter__(self) -> Ros1BagReader:
         self.open()
@@ -188,6 +197,7 @@ class Ros1BagReader:
                 and fields.get("op") == b"\x05"
                 and fields.get("compression") == b"none"
             ):
+                self._cut(pos, "cut inside a chunk")
                 return fields, data, pos + 8 + hlen + len(data)
             return None
         return fields, data, pos + 8 + hlen + dlen
@@ -219,7 +229,7 @@ class Ros1BagReader:
         fields, _data, first = rec
         index_pos = struct.unpack("<Q", fields["index_pos"])[0]
         chunk_count = _U32.unpack(fields["chunk_count"])[0]
-        size = self.path.stat().st_size
+        size = self.file_size = self.path.stat().st_size
         if 0 < index_pos < size and chunk_count:
             self.indexed = self._read_index(index_pos, chunk_count)
         if not self.indexed:
@@ -263,21 +273,31 @@ class Ros1BagReader:
         self._chunks = chunks
         return True
 
+    def _cut(self, pos: int, why: str) -> None:
+        if not self.truncated:
+            self.truncated, self.truncated_at, self.truncation = True, pos, why
+
     def _scan(self, pos: int) -> None:
         """Unindexed bag: find the chunks (and their connections, times) linearly."""
         while True:
             try:
                 rec = self._read_record(pos, partial_chunk=True)
-            except (ValueError, struct.error):
+            except (ValueError, struct.error, KeyError):
+                self._cut(pos, "a damaged record")
                 return
             if rec is None:
+                if pos < self.file_size:
+                    self._cut(pos, "cut inside a record")
+                else:
+                    self._cut(pos, "no index (the recorder did not finish)")
                 return
             fields, data, nxt = rec
             op = fields.get("op")
             if op == b"\x05":
                 try:
                     t, c, _o, _l, _buf = self._parse_chunk(fields, data)
-                except (KeyError, ValueError, struct.error, OSError):
+                except (KeyError, ValueError, struct.error, OSError, EOFError):
+                    self._cut(pos, "a damaged chunk")
                     return
                 if len(t):
                     cids, k = np.unique(c, return_counts=True)
@@ -361,11 +381,21 @@ class Ros1BagReader:
             yield from self._emit(active, limit)
             if i >= len(chunks):
                 return
-            rec = self._read_record(chunks[i].pos, partial_chunk=True)
+            info = chunks[i]
+            try:
+                rec = self._read_record(info.pos, partial_chunk=True)
+            except (ValueError, struct.error, KeyError):
+                rec = None
             i += 1
             if rec is None:
+                self.lost.append((info.start, info.end, tuple(info.counts), "unreadable chunk"))
                 continue
-            t, c, o, ln, buf = self._parse_chunk(rec[0], rec[1])
+            try:
+                t, c, o, ln, buf = self._parse_chunk(rec[0], rec[1])
+            except (KeyError, ValueError, struct.error, OSError, EOFError) as exc:
+                reason = f"chunk does not decompress ({' '.join(str(exc).split())})"
+                self.lost.append((info.start, info.end, tuple(info.counts), reason))
+                continue
             keep = np.isin(c, want_arr) & (t >= lo) & (t < hi)
             order = np.flatnonzero(keep)
             order = order[np.argsort(t[order], kind="stable")]
@@ -460,18 +490,52 @@ def iter_messages(
     *,
     start_ns: int | None = None,
     stop_ns: int | None = None,
+    report: dict[str, Any] | None = None,
 ) -> Iterator[BagMessage]:
     """Raw messages (topic, msgtype, log time, serialized bytes) in log-time order.
 
     ``start_ns`` is inclusive, ``stop_ns`` exclusive. Payloads are ROS 1 serialized for
-    ``.bag`` files and CDR for ROS 2 bags.
+    ``.bag`` files and CDR for ROS 2 bags. With ``report`` (a dict), a cut or damaged
+    bag ends the messages instead of raising, and ``report`` says so at the end:
+    ``messages`` (count), ``truncated``/``where``, ``lost`` (ROS 1 chunks that could
+    not be read: start, end, topics, reason), ``ros1``.
     """
     with _open_reader(Path(path)) as reader:
         conns = _select(reader, topics)
         if not conns:
             return
-        for conn, t, data in reader.messages(connections=conns, start=start_ns, stop=stop_ns):
-            yield BagMessage(conn.topic, conn.msgtype, t, data)
+        names = {c.id: c.topic for c in conns} if isinstance(reader, Ros1BagReader) else {}
+        lost_in: list = getattr(reader, "lost", [])
+        lost_out: list = report.setdefault("lost", []) if report is not None else []
+        n = 0
+        try:
+            for conn, t, data in reader.messages(
+                connections=conns, start=start_ns, stop=stop_ns
+            ):
+                while len(lost_out) < len(lost_in):  # said before the messages after it
+                    a, b, cids, why = lost_in[len(lost_out)]
+                    lost_out.append((a, b, sorted({names[c] for c in cids if c in names}), why))
+                n += 1
+                yield BagMessage(conn.topic, conn.msgtype, t, data)
+        except (sqlite3.DatabaseError, OSError, ValueError, EOFError) as exc:
+            # a ROS 2 bag cut or damaged (sqlite: "database disk image is malformed")
+            if report is None:
+                raise
+            report["truncated"] = True
+            report["where"] = f"reading stopped at a damaged part ({' '.join(str(exc).split())})"
+        finally:
+            if report is not None:
+                report["messages"] = n
+                if isinstance(reader, Ros1BagReader):
+                    report["ros1"] = True
+                    if reader.truncated:
+                        report["truncated"] = True
+                        report["where"] = (
+                            f"the file ends at byte {reader.file_size} ({reader.truncation}; "
+                            f"the last complete record ends at byte {reader.truncated_at})"
+                        )
+                    for a, b, cids, why in lost_in[len(lost_out) :]:
+                        lost_out.append((a, b, sorted({names[c] for c in cids if c in names}), why))
 
 
 @dataclass

@@ -57,6 +57,7 @@ class LogSource(Source):
             reorder_window_s=p.reorder_window,
             logger=self.ctx.log,
         )
+        self._merger.strict = bool(getattr(p, "strict", False))
         return self._merger
 
     def stats(self) -> dict[str, Any]:

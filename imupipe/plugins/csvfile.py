@@ -68,6 +68,9 @@ class CsvSourceParams(Params):
         description="units for canonical headers without [unit] (default lsb for raw fields)",
     )
     delimiter: str = ParamField(",", description="field separator")
+    strict: bool = ParamField(
+        False, description="a cut-off last line (a truncated file) is an error, not a warning"
+    )
 
 
 class CsvSource(Source):
@@ -197,7 +200,7 @@ class CsvSource(Source):
                 try:
                     cols, present = parser.parse(lines, first)
                 except DataError:
-                    if not unterminated:
+                    if not unterminated or self.params.strict:
                         raise
                     self.skipped_truncated += 1
                     self.ctx.log.warning(
@@ -222,6 +225,12 @@ class CsvSource(Source):
         try:
             yield from list(parser.parse_block(data + b"\n", first))
         except DataError:
+            if self.params.strict:
+                where = first + data.count(b"\n")
+                raise DataError(
+                    f"--strict: {self.path}:{where}: the last line is incomplete (truncated "
+                    "file?); nothing written"
+                ) from None
             # A crashed recorder leaves a cut-off last line: keep the complete ones.
             self.skipped_truncated += 1
             self.ctx.log.warning(

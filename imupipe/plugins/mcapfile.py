@@ -21,6 +21,7 @@ from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import ParamError
 from imupipe.plugins._logplugins import LogSink, LogSource
+from imupipe.terminal import printable
 
 _ENCODINGS = {"cdr": 2, "ros1": 1}
 
@@ -198,6 +199,15 @@ class McapSource(LogSource):
                 feeds[key] = merger.appenders(ch.topic) if ok else None
             return feeds[key]
 
+        n_lost = 0
+
+        def sync_losses() -> None:  # damaged chunks the scan met: mask, never carry over
+            nonlocal n_lost
+            while n_lost < len(scan.lost):
+                e = scan.lost[n_lost]
+                n_lost += 1
+                merger.lose(e["topics"], e["start"], e["end"], e["reason"])
+
         try:
             last = None
             feed = None
@@ -217,6 +227,7 @@ class McapSource(LogSource):
                         k += take
                         if k >= batch_size:
                             k = 0
+                            sync_losses()
                             yield from merger.ready()
                     continue
                 ch = m[0]
@@ -230,13 +241,17 @@ class McapSource(LogSource):
                 k += 1
                 if k >= batch_size:
                     k = 0
+                    sync_losses()
                     yield from merger.ready()
+            sync_losses()
             yield from merger.finish(scan.truncated)
+            for w in scan.warnings:
+                self.ctx.log.warning("%s: %s", self.path, printable(w))
+            if scan.truncated:
+                merger.truncation = f"truncated at byte {scan.truncated_at}"
             merger.report()
         finally:
             scan.close()
-        for w in scan.warnings:
-            self.ctx.log.warning("%s: %s", self.path, w)
 
     def stats(self) -> dict[str, Any]:
         out: dict[str, Any] = {}

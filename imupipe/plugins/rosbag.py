@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field as ParamField
 from ruamel.yaml import YAML
@@ -148,10 +148,18 @@ class RosbagSource(LogSource):
         wanted = {t.topic: t.msgtype for t in plan.topics}
         norm: dict[str, str | None] = {}
 
+        report: dict[str, Any] = {}
+
         def messages() -> Iterator[tuple[str, int, bytes]]:
-            gen = iter_messages(self._target, list(wanted))
+            gen = iter_messages(self._target, list(wanted), report=report)
+            lost = report.setdefault("lost", [])
+            synced = 0
             try:
                 for m in gen:
+                    while synced < len(lost):  # a chunk that could not be read: mask it
+                        a, b, topics, why = lost[synced]
+                        synced += 1
+                        merger.lose(topics or None, a, b, why)
                     mt = norm.get(m.msgtype)
                     if mt is None:
                         mt = norm[m.msgtype] = ls.norm_type(m.msgtype)
@@ -159,8 +167,27 @@ class RosbagSource(LogSource):
                         yield m.topic, m.log_time_ns, m.data
             finally:
                 gen.close()
+            for a, b, topics, why in lost[synced:]:
+                merger.lose(topics or None, a, b, why)
 
-        yield from ls.merge_messages(messages(), merger)
+        def truncated() -> bool:
+            if not report.get("truncated"):
+                return False
+            merger.truncation = report.get("where", "truncated")
+            self.ctx.log.warning(
+                "%s: the bag is cut short: %s; recovered %d complete message%s%s",
+                self.path,
+                report.get("where", "it ends early"),
+                report.get("messages", 0),
+                "" if report.get("messages", 0) == 1 else "s",
+                " (ROS 1 bags carry no checksums: damage inside a message cannot be "
+                "detected)"
+                if report.get("ros1")
+                else "",
+            )
+            return True
+
+        yield from ls.merge_messages(messages(), merger, truncated)
 
 
 class RosbagSinkParams(ls.LogSinkParams):

@@ -8,6 +8,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from imupipe import __version__
 
 RAW_HEADER = "t_ns,accel_x [lsb],accel_y [lsb],accel_z [lsb]\n"
@@ -88,20 +90,42 @@ def test_runtime_failure_exits_1_with_one_clear_line(cli, tmp_path):
     assert r.returncode == 1 and "Traceback" in r.stderr
 
 
-def test_ctrl_c_exits_130_after_flushing_sinks(tmp_path):
+def _wait_until(cond, timeout=60.0, what="the condition"):
+    """Poll ``cond`` (never a fixed sleep as synchronisation); fail after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+def _part_lines(folder, n):
+    def check():
+        return any(p.read_bytes().count(b"\n") >= n for p in folder.glob(".out.csv.*.part"))
+
+    return check
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+def test_ctrl_c_exits_130_after_flushing_sinks(tmp_path, sig):
+    """SIGINT, SIGTERM and SIGHUP: flush and close every sink, exit 128 + n."""
     (tmp_path / "g.yaml").write_text(
         "imupipe: 1\n"
         "sources: {tick: {plugin: ticker, period_s: 0.01}}\n"
-        "sinks: {out: {plugin: csv, inputs: [tick], path: out.csv}}\n"
+        "sinks: {out: {plugin: csv, inputs: [tick], path: out.csv, fsync_interval: 0.05}}\n"
     )
     proc = subprocess.Popen(
         [sys.executable, "-m", "imupipe", "run", "g.yaml"],
         cwd=tmp_path, stderr=subprocess.PIPE, text=True,
     )
-    time.sleep(2.0)
-    os.kill(proc.pid, signal.SIGINT)
-    _, stderr = proc.communicate(timeout=30)
-    assert proc.returncode == 130, stderr
+    try:
+        _wait_until(_part_lines(tmp_path, 12), what="12 lines in the .part file")
+    finally:
+        os.kill(proc.pid, sig)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + sig, stderr
+    assert "Traceback" not in stderr
+    assert f"interrupted by {signal.Signals(sig).name}" in stderr
     lines = (tmp_path / "out.csv").read_text().splitlines()
     assert len(lines) > 10
     assert all(line.endswith(",0.0,0.0,1.0") for line in lines[1:])
