@@ -30,6 +30,7 @@ from imupipe.formats.mcap_info import (
 )
 from imupipe.formats.mcap_read import McapError
 from imupipe.pipeline.build import ParamError
+from imupipe.terminal import printable
 
 
 def _size(path: Path) -> int:
@@ -238,8 +239,8 @@ def info(
         if json_:
             typer.echo(json.dumps(s, indent=2))
         elif fmt == "mcap":
-            typer.echo(format_info_text(s), nl=False)
+            typer.echo(printable(format_info_text(s)), nl=False)  # names from the file
         else:
-            typer.echo(format_other_text(s), nl=False)
+            typer.echo(printable(format_other_text(s)), nl=False)
 
     guarded(go)

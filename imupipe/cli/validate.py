@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from imupipe.cli.common import err, guarded, load_and_build
+from imupipe.terminal import printable
 
 
 def validate(
@@ -32,7 +33,7 @@ def validate(
                 for node_id in built.order:
                     schema = built.schemas.get(node_id)
                     if schema is not None:
-                        typer.echo(f"{node_id}: {schema.describe()}")
+                        typer.echo(printable(f"{node_id}: {schema.describe()}"))
         finally:
             built.close_all()
         err(f"{graph}: ok ({len(built.nodes)} nodes)")

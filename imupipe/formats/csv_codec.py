@@ -44,7 +44,7 @@ MAX_COLUMNS = 4096
 #: a .csv.gz may expand this many times its compressed size (CSV of numbers: 3-10x;
 #: a "gzip bomb" of one repeated byte: 1000x) once past GZIP_FREE bytes
 GZIP_MAX_RATIO = 100
-GZIP_FREE = 64 << 20
+GZIP_FREE = 16 << 20
 _HEADER_CELL = re.compile(r"^(?P<name>.*?)\s*(?:\[(?P<unit>[^\]]*)\])?\s*$")
 _INT_TEXT = re.compile(r"^[+-]?\d+$")
 _PATTERNS: tuple[tuple[str, ...], ...] = (
@@ -183,6 +183,8 @@ class ChunkParser:
         ``compiled``: parse an integer-only CSV with the numba kernel (else numpy's C
         reader). A block with blank lines, empty cells or anything odd is parsed line by
         line as before (:meth:`parse`), which also names the file and line of a bad cell."""
+        if not data.strip():
+            return  # only blank lines (at C speed: a file of newlines must not take minutes)
         if lines is None:
             lines = data.count(b"\n")
         if compiled and lines and self.all_int and len(self.delimiter) == 1:
@@ -503,57 +505,44 @@ def _slow_row(batch: Batch, schema: Schema, i: int) -> str:
     return ",".join(cells)
 
 
-class _BoundedGzip(gzip.GzipFile):
+class _BoundedGzip(io.RawIOBase):
     """A ``.gz`` reader that stops a decompression bomb: past :data:`GZIP_FREE` bytes
     out, more than :data:`GZIP_MAX_RATIO` times the compressed bytes read is an error."""
 
     def __init__(self, path: Path):
         self._raw = path.open("rb")
+        self._gz = gzip.GzipFile(fileobj=self._raw, mode="rb")
         self._name = str(path)
-        super().__init__(fileobj=self._raw, mode="rb")
+        self._out = 0
 
-    def _check(self) -> None:
-        out = self.tell()
-        if out > GZIP_FREE:
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        n = self._gz.readinto(b)
+        self._out += n
+        if self._out > GZIP_FREE:
             used = max(self._raw.tell(), 1)
-            if out > used * GZIP_MAX_RATIO:
+            if self._out > used * GZIP_MAX_RATIO:
                 raise DataError(
                     f"{self._name}: decompresses to more than {GZIP_MAX_RATIO} times its "
-                    f"size ({out:,} bytes from {used:,}); refused as a gzip bomb"
+                    f"size ({self._out:,} bytes from {used:,}); refused as a gzip bomb"
                 )
-
-    def read(self, size=-1):
-        if size is None or size < 0:
-            size = BLOCK_BYTES  # never the whole stream at once
-        data = super().read(size)
-        self._check()
-        return data
-
-    def read1(self, size=-1):
-        data = super().read1(BLOCK_BYTES if size is None or size < 0 else size)
-        self._check()
-        return data
-
-    def readline(self, size=-1):
-        data = super().readline(MAX_LINE + 1 if size is None or size < 0 else size)
-        self._check()
-        return data
-
-    def readinto(self, b):
-        n = super().readinto(b)
-        self._check()
         return n
 
     def close(self) -> None:
         try:
-            super().close()
+            self._gz.close()
         finally:
             self._raw.close()
+            super().close()
 
 
 def open_bytes(path: Path):
     """The file for binary reading; ``.gz`` files are decompressed on the fly (bounded)."""
-    return _BoundedGzip(path) if path.suffix == ".gz" else path.open("rb")
+    if path.suffix == ".gz":
+        return io.BufferedReader(_BoundedGzip(path), BLOCK_BYTES)
+    return path.open("rb")
 
 
 def open_text(path: Path):
@@ -573,7 +562,6 @@ def _bounded_line(fh, path: Path, lineno: int) -> bytes:
 def read_header(path: Path, delimiter: str = ",") -> tuple[list[str], list[list[str]]]:
     """The header row and up to 200 following rows (for dtype sniffing), each line
     bounded (:data:`MAX_LINE`, :data:`MAX_COLUMNS`) before it is split."""
-    lines: list[bytes] = []
     with open_bytes(path) as fh:
         head = _bounded_line(fh, path, 1)
         if not head:
@@ -583,14 +571,12 @@ def read_header(path: Path, delimiter: str = ",") -> tuple[list[str], list[list[
                 f"{path}:1: the header has more than {MAX_COLUMNS:,} columns (not a CSV of "
                 "samples?)"
             )
-        lineno = 1
-        while len(lines) < 200:
-            lineno += 1
-            line = _bounded_line(fh, path, lineno)
-            if not line:
-                break
-            if line.strip():
-                lines.append(line)
+        # the sample: whole lines of the next 256 kB (split at C speed: a file of blank
+        # lines must not cost a call per line)
+        block = fh.read(1 << 18)
+        if len(block) == 1 << 18:
+            block = block[: block.rfind(b"\n") + 1]
+        lines = [ln + b"\n" for ln in block.split(b"\n") if ln.strip()][:200]
     try:
         text = [b.decode("utf-8") for b in (head.removeprefix(b"\xef\xbb\xbf"), *lines)]
     except UnicodeDecodeError as exc:

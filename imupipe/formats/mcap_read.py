@@ -1019,6 +1019,7 @@ class McapScan:
             unpack_hdr = _REC_HDR.unpack_from
             new = _new_message
             M = McapMessage
+            junk = 0
             while True:
                 n = len(buf)
                 if pos + 31 > n:
@@ -1136,6 +1137,17 @@ class McapScan:
                             self._problem(f"bad closing magic at byte {base + pos}")
                     return
                 else:
+                    if op not in _OP_NAMES:  # opcode 0 padding, unknown records: bounded
+                        junk += 1
+                        if junk > MAX_OTHER_RECORDS:
+                            consumed = base + pos
+                            self._problem(
+                                f"more than {MAX_OTHER_RECORDS:,} records of no known kind "
+                                f"(zero-length padding?) by byte {base + pos}; treating the "
+                                "rest of the file as damaged"
+                            )
+                            self._set_truncated(base + pos, "a flood of unknown records")
+                            return
                     self._top_record(buf, op, body, end, base + pos)
                     pos = end
                 consumed = base + pos

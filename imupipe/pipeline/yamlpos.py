@@ -58,6 +58,8 @@ def compose(text: str) -> Node | None:
         raise YamlSyntaxError(
             f"the graph is {len(text):,} characters; the limit is {MAX_TEXT:,}", Pos(1, 1)
         )
+    if text.count("[") + text.count("{") > MAX_DEPTH:  # the parser is slow on deep flows
+        _check_flow_depth(text)
     try:
         node = _yaml.compose(text)
     except MarkedYAMLError as exc:
@@ -72,6 +74,41 @@ def compose(text: str) -> Node | None:
     if node is not None:
         check_tree(node)
     return node
+
+
+def _check_flow_depth(text: str) -> None:
+    """Refuse flow collections (``[[[...`` / ``{{{...``) nested deeper than
+    :data:`MAX_DEPTH` before the parser spends seconds on them (quotes and comments
+    are skipped; a wrong guess only means the parser decides)."""
+    depth = 0
+    line, col = 1, 0
+    quote = ""
+    comment = False
+    prev = " "
+    for ch in text:
+        col += 1
+        if ch == "\n":
+            line, col, comment = line + 1, 0, False
+            if quote == "'" or quote == '"':
+                pass  # quoted scalars may span lines
+        elif comment:
+            pass
+        elif quote:
+            if ch == quote:
+                quote = ""
+        elif ch in "'\"" and prev in " \t[{,:":
+            quote = ch
+        elif ch == "#" and prev in " \t":
+            comment = True
+        elif ch in "[{":
+            depth += 1
+            if depth > MAX_DEPTH:
+                raise YamlSyntaxError(
+                    f"the YAML nests deeper than {MAX_DEPTH} levels", Pos(line, col)
+                )
+        elif ch in "]}":
+            depth = max(depth - 1, 0)
+        prev = ch
 
 
 def _one_line(exc: BaseException) -> str:

@@ -202,7 +202,8 @@ def test_decimal_text_firmware_bug_exits_1_with_a_clear_error(tmp_path):
     assert r.returncode == 1, r.stderr
     assert "decimal text" in r.stderr and "PRINT_BINARY" in r.stderr
     assert "Traceback" not in r.stderr
-    assert (tmp_path / "out.csv").exists() and no_part_files(tmp_path)
+    # nothing was received: no output, and no temporary file left over either
+    assert not (tmp_path / "out.csv").exists() and no_part_files(tmp_path)
 
 
 def test_hangup_without_reconnect_exits_1_with_the_sink_flushed_and_closed(tmp_path):
@@ -213,8 +214,11 @@ def test_hangup_without_reconnect_exits_1_with_the_sink_flushed_and_closed(tmp_p
     assert r.returncode == 1, r.stderr
     assert "disconnected" in r.stderr and "reconnect is off" in r.stderr
     assert "Traceback" not in r.stderr
-    assert_raw_rows(tmp_path / "out.csv", rec, np.arange(150))
-    assert no_part_files(tmp_path)
+    # a failed run never takes the final name; what was received is kept, and said where
+    assert not (tmp_path / "out.csv").exists()
+    (kept,) = tmp_path.glob(".out.csv.*.part")
+    assert f"kept in {kept}" in r.stderr
+    assert_raw_rows(kept, rec, np.arange(150))
 
 
 def test_timeout_names_baud_rate_and_dialect_and_exits_1(tmp_path):

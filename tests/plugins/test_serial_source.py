@@ -250,7 +250,10 @@ def test_reconnect_false_ends_with_an_error_and_the_sink_closed(tmp_path):
         run_yaml(graph(emu.path, "{plugin: csv, path: out.csv}", reconnect="false"), tmp_path)
     assert ei.value.exit_code == 1 and "disconnected" in str(ei.value)
     assert "node 'imu'" in str(ei.value)
-    header, rows = read_csv(tmp_path / "out.csv")
+    # a failed run: what was received is kept under the temporary name, said in the log
+    assert not (tmp_path / "out.csv").exists()
+    (kept,) = tmp_path.glob(".out.csv.*.part")
+    header, rows = read_csv(kept)
     assert len(rows) == 120
     assert (raw_columns(header, rows)["gyro"] == rec["gyro"][:120]).all()
 
