@@ -54,6 +54,7 @@ nav:
       - Log formats: formats.md
       - Accuracy: accuracy.md
       - Scaling: scaling.md
+      - Reliability: reliability.md
   - Plugins:
       - Writing plugins: plugins.md
       - Hooks: hooks.md
