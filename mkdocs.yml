@@ -70,6 +70,7 @@ nav:
       - Flight logs and joins: flight-logs.md
       - Accuracy: accuracy.md
       - Scaling: scaling.md
+      - Reliability: reliability.md
   - Plugins:
       - Writing plugins: plugins.md
       - Hooks: hooks.md

@@ -98,7 +98,7 @@ def stream_params(
     if time is not None:
         out["time"] = time
     if strict:
-        out["strict_stamps"] = True
+        out["strict"] = True
     return out
 
 

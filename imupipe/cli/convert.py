@@ -161,14 +161,14 @@ def build_convert_graph(
     storage: str | None = None,
     source_params: dict | None = None,
     ros2_distro: str | None = None,
+    strict: bool = False,
 ) -> GraphSpec:
     spec = GraphSpec(file="imupipe convert", base_dir=Path.cwd())
+    src_params: dict = {"path": str(src), **(source_params or {})}
+    if strict:  # any loss the reader meets is an error: nothing is written
+        src_params["strict"] = True
     spec.nodes["input"] = NodeSpec(
-        "input",
-        "source",
-        NOWHERE,
-        plugin=_SOURCE[src_fmt],
-        params={"path": str(src), **(source_params or {})},
+        "input", "source", NOWHERE, plugin=_SOURCE[src_fmt], params=src_params
     )
     upstream = "input"
     if start is not None or end is not None:
@@ -260,8 +260,8 @@ def convert(
     strict: Annotated[
         bool,
         typer.Option(
-            help="any loss (a topic or field left out, unusable stamps) is an error: exit 1, "
-            "nothing written"
+            help="turn any loss into exit 1 with nothing written: a topic or field left "
+            "out, unusable stamps, damaged or cut data"
         ),
     ] = False,
     batch_size: Annotated[int, typer.Option(min=1, help="samples per batch")] = DEFAULT_BATCH_SIZE,
@@ -336,6 +336,7 @@ def convert(
             storage=storage,
             source_params=source_params,
             ros2_distro=ros2_distro,
+            strict=strict,
         )
         try:
             built = build_graph(spec)

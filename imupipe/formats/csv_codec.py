@@ -37,6 +37,14 @@ from imupipe.pipeline.schema import (
 )
 
 TIME_COLUMN = "t_ns"
+
+#: Limits on a CSV (docs/reliability.md): an IMU log's line is well under 1 kB.
+MAX_LINE = 1 << 20  # bytes in one line (the header too)
+MAX_COLUMNS = 4096
+#: a .csv.gz may expand this many times its compressed size (CSV of numbers: 3-10x;
+#: a "gzip bomb" of one repeated byte: 1000x) once past GZIP_FREE bytes
+GZIP_MAX_RATIO = 100
+GZIP_FREE = 16 << 20
 _HEADER_CELL = re.compile(r"^(?P<name>.*?)\s*(?:\[(?P<unit>[^\]]*)\])?\s*$")
 _INT_TEXT = re.compile(r"^[+-]?\d+$")
 _PATTERNS: tuple[tuple[str, ...], ...] = (
@@ -180,6 +188,8 @@ class ChunkParser:
         ``compiled``: parse an integer-only CSV with the numba kernel (else numpy's C
         reader). A block with blank lines, empty cells or anything odd is parsed line by
         line as before (:meth:`parse`), which also names the file and line of a bad cell."""
+        if not data.strip():
+            return  # only blank lines (at C speed: a file of newlines must not take minutes)
         if lines is None:
             lines = data.count(b"\n")
         if compiled and lines and self.all_int and len(self.delimiter) == 1:
@@ -232,7 +242,10 @@ class ChunkParser:
         present = np.ones((n, self.width), bool)
         for i, line in enumerate(lines):
             lineno = first_line + i
-            cells = next(csv.reader([line], delimiter=self.delimiter))
+            try:
+                cells = next(csv.reader([line], delimiter=self.delimiter))
+            except csv.Error as exc:
+                raise DataError(f"{self.path}:{lineno}: not a CSV line ({exc})") from None
             if len(cells) != self.width:
                 raise DataError(
                     f"{self.path}:{lineno}: expected {self.width} columns, got {len(cells)}"
@@ -262,7 +275,7 @@ class ChunkParser:
 BLOCK_BYTES = 1 << 20
 
 
-def iter_blocks(handle, first_line: int, block_bytes: int = BLOCK_BYTES):
+def iter_blocks(handle, first_line: int, block_bytes: int = BLOCK_BYTES, name: str = ""):
     """Yield ``(data, first line number, line count, unterminated)`` from a binary file
     handle positioned at a line start: ``data`` is whole lines (each ending in
     ``\\n``), about ``block_bytes`` of them; the last block holds whatever follows the
@@ -277,6 +290,11 @@ def iter_blocks(handle, first_line: int, block_bytes: int = BLOCK_BYTES):
         cut = data.rfind(b"\n") + 1
         if cut == 0:
             rest = data
+            if len(rest) > MAX_LINE:
+                raise DataError(
+                    f"{name or 'the CSV'}:{lineno}: a line longer than {MAX_LINE:,} bytes "
+                    "(not a CSV of samples?)"
+                )
             continue
         rest = data[cut:]
         block = data[:cut] if cut < len(data) else data
@@ -494,30 +512,87 @@ def _slow_row(batch: Batch, schema: Schema, i: int) -> str:
     return ",".join(cells)
 
 
+class _BoundedGzip(io.RawIOBase):
+    """A ``.gz`` reader that stops a decompression bomb: past :data:`GZIP_FREE` bytes
+    out, more than :data:`GZIP_MAX_RATIO` times the compressed bytes read is an error."""
+
+    def __init__(self, path: Path):
+        self._raw = path.open("rb")
+        self._gz = gzip.GzipFile(fileobj=self._raw, mode="rb")
+        self._name = str(path)
+        self._out = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        n = self._gz.readinto(b)
+        self._out += n
+        if self._out > GZIP_FREE:
+            used = max(self._raw.tell(), 1)
+            if self._out > used * GZIP_MAX_RATIO:
+                raise DataError(
+                    f"{self._name}: decompresses to more than {GZIP_MAX_RATIO} times its "
+                    f"size ({self._out:,} bytes from {used:,}); refused as a gzip bomb"
+                )
+        return n
+
+    def close(self) -> None:
+        try:
+            self._gz.close()
+        finally:
+            self._raw.close()
+            super().close()
+
+
 def open_bytes(path: Path):
-    """The file for binary reading; ``.gz`` files are decompressed on the fly."""
-    return gzip.open(path, "rb") if path.suffix == ".gz" else path.open("rb")
+    """The file for binary reading; ``.gz`` files are decompressed on the fly (bounded)."""
+    if path.suffix == ".gz":
+        return io.BufferedReader(_BoundedGzip(path), BLOCK_BYTES)
+    return path.open("rb")
 
 
 def open_text(path: Path):
     """The file as UTF-8 text (a BOM is dropped, newlines kept); ``.gz`` decompressed."""
-    if path.suffix == ".gz":
-        return gzip.open(path, "rt", newline="", encoding="utf-8-sig")
-    return path.open(newline="", encoding="utf-8-sig")
+    return io.TextIOWrapper(open_bytes(path), encoding="utf-8-sig", newline="")
+
+
+def _bounded_line(fh, path: Path, lineno: int) -> bytes:
+    line = fh.readline(MAX_LINE + 1)
+    if len(line) > MAX_LINE:
+        raise DataError(
+            f"{path}:{lineno}: a line longer than {MAX_LINE:,} bytes (not a CSV of samples?)"
+        )
+    return line
 
 
 def read_header(path: Path, delimiter: str = ",") -> tuple[list[str], list[list[str]]]:
-    """The header row and up to 200 following rows (for dtype sniffing)."""
-    with open_text(path) as fh:
-        reader = csv.reader(fh, delimiter=delimiter)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise DataError(f"{path}: the file is empty (no header row)") from None
-        sample = []
-        for row in reader:
-            if row:
-                sample.append(row)
-            if len(sample) >= 200:
-                break
+    """The header row and up to 200 following rows (for dtype sniffing), each line
+    bounded (:data:`MAX_LINE`, :data:`MAX_COLUMNS`) before it is split."""
+    with open_bytes(path) as fh:
+        head = _bounded_line(fh, path, 1)
+        if not head:
+            raise DataError(f"{path}: the file is empty (no header row)")
+        if head.count(delimiter.encode()) >= MAX_COLUMNS:
+            raise DataError(
+                f"{path}:1: the header has more than {MAX_COLUMNS:,} columns (not a CSV of "
+                "samples?)"
+            )
+        # the sample: whole lines of the next 256 kB (split at C speed: a file of blank
+        # lines must not cost a call per line)
+        block = fh.read(1 << 18)
+        if len(block) == 1 << 18:
+            block = block[: block.rfind(b"\n") + 1]
+        lines = [ln + b"\n" for ln in block.split(b"\n") if ln.strip()][:200]
+    try:
+        text = [b.decode("utf-8") for b in (head.removeprefix(b"\xef\xbb\xbf"), *lines)]
+    except UnicodeDecodeError as exc:
+        raise DataError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    try:
+        rows = list(csv.reader(text, delimiter=delimiter))
+    except csv.Error as exc:
+        raise DataError(f"{path}: not a CSV file ({exc})") from None
+    header, sample = rows[0], [r for r in rows[1:] if r]
+    if len(header) > MAX_COLUMNS:
+        raise DataError(f"{path}:1: the header has more than {MAX_COLUMNS:,} columns")
     return header, sample

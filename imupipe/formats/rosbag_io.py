@@ -14,9 +14,11 @@ ROS 2 RIHS01), when the bag has one, matches imupipe's definition of the type.
 
 Writing (:class:`BagWriter`) registers connections with imupipe's message definitions
 (ROS 1: definition text with dependencies + md5sum; ROS 2: ``ros2msg`` text + RIHS01
-hash) and writes raw serialized bytes. Output is atomic: a ``.bag`` is written as
-``<path>.part`` and a ROS 2 bag inside ``<path>.part/`` and renamed on
-:meth:`BagWriter.close`; a ROS 2 bag is only complete once ``metadata.yaml`` exists.
+hash) and writes raw serialized bytes. Output is atomic: a ``.bag`` is written as a
+fresh temporary file ``.<name>.<random>.part`` and a ROS 2 bag inside a fresh
+temporary folder of that name (:mod:`imupipe.outputs`: never an existing name, never
+through a symlink, a crash's leftover kept), and renamed on :meth:`BagWriter.close`;
+a ROS 2 bag is only complete once ``metadata.yaml`` exists.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from __future__ import annotations
 import bz2
 import os
 import shutil
+import sqlite3
 import struct
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -38,6 +41,7 @@ from rosbags.rosbag2 import Reader as Reader2
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys.msg import normalize_msgtype
 
+from imupipe import outputs
 from imupipe.formats import msgs
 from imupipe.formats import ros_codec as rc
 
@@ -146,6 +150,14 @@ class Ros1BagReader:
         self._conns: dict[int, Ros1Connection] = {}
         self._chunks: list[_ChunkInfo] = []
         self.indexed = False
+        #: the file ends early (a crashed or copied-while-recording bag): where the last
+        #: complete record ends, and why
+        self.truncated = False
+        self.truncated_at: int | None = None
+        self.truncation = ""
+        self.file_size = 0
+        #: chunks whose messages could not be read: (start, end, connection ids, reason)
+        self.lost: list[tuple[int, int, tuple[int, ...], str]] = []
 
     def __enter__(self) -> Ros1BagReader:
         self.open()
@@ -185,6 +197,7 @@ class Ros1BagReader:
                 and fields.get("op") == b"\x05"
                 and fields.get("compression") == b"none"
             ):
+                self._cut(pos, "cut inside a chunk")
                 return fields, data, pos + 8 + hlen + len(data)
             return None
         return fields, data, pos + 8 + hlen + dlen
@@ -216,7 +229,7 @@ class Ros1BagReader:
         fields, _data, first = rec
         index_pos = struct.unpack("<Q", fields["index_pos"])[0]
         chunk_count = _U32.unpack(fields["chunk_count"])[0]
-        size = self.path.stat().st_size
+        size = self.file_size = self.path.stat().st_size
         if 0 < index_pos < size and chunk_count:
             self.indexed = self._read_index(index_pos, chunk_count)
         if not self.indexed:
@@ -260,21 +273,31 @@ class Ros1BagReader:
         self._chunks = chunks
         return True
 
+    def _cut(self, pos: int, why: str) -> None:
+        if not self.truncated:
+            self.truncated, self.truncated_at, self.truncation = True, pos, why
+
     def _scan(self, pos: int) -> None:
         """Unindexed bag: find the chunks (and their connections, times) linearly."""
         while True:
             try:
                 rec = self._read_record(pos, partial_chunk=True)
-            except (ValueError, struct.error):
+            except (ValueError, struct.error, KeyError):
+                self._cut(pos, "a damaged record")
                 return
             if rec is None:
+                if pos < self.file_size:
+                    self._cut(pos, "cut inside a record")
+                else:
+                    self._cut(pos, "no index (the recorder did not finish)")
                 return
             fields, data, nxt = rec
             op = fields.get("op")
             if op == b"\x05":
                 try:
                     t, c, _o, _l, _buf = self._parse_chunk(fields, data)
-                except (KeyError, ValueError, struct.error, OSError):
+                except (KeyError, ValueError, struct.error, OSError, EOFError):
+                    self._cut(pos, "a damaged chunk")
                     return
                 if len(t):
                     cids, k = np.unique(c, return_counts=True)
@@ -358,11 +381,21 @@ class Ros1BagReader:
             yield from self._emit(active, limit)
             if i >= len(chunks):
                 return
-            rec = self._read_record(chunks[i].pos, partial_chunk=True)
+            info = chunks[i]
+            try:
+                rec = self._read_record(info.pos, partial_chunk=True)
+            except (ValueError, struct.error, KeyError):
+                rec = None
             i += 1
             if rec is None:
+                self.lost.append((info.start, info.end, tuple(info.counts), "unreadable chunk"))
                 continue
-            t, c, o, ln, buf = self._parse_chunk(rec[0], rec[1])
+            try:
+                t, c, o, ln, buf = self._parse_chunk(rec[0], rec[1])
+            except (KeyError, ValueError, struct.error, OSError, EOFError) as exc:
+                reason = f"chunk does not decompress ({' '.join(str(exc).split())})"
+                self.lost.append((info.start, info.end, tuple(info.counts), reason))
+                continue
             keep = np.isin(c, want_arr) & (t >= lo) & (t < hi)
             order = np.flatnonzero(keep)
             order = order[np.argsort(t[order], kind="stable")]
@@ -457,18 +490,52 @@ def iter_messages(
     *,
     start_ns: int | None = None,
     stop_ns: int | None = None,
+    report: dict[str, Any] | None = None,
 ) -> Iterator[BagMessage]:
     """Raw messages (topic, msgtype, log time, serialized bytes) in log-time order.
 
     ``start_ns`` is inclusive, ``stop_ns`` exclusive. Payloads are ROS 1 serialized for
-    ``.bag`` files and CDR for ROS 2 bags.
+    ``.bag`` files and CDR for ROS 2 bags. With ``report`` (a dict), a cut or damaged
+    bag ends the messages instead of raising, and ``report`` says so at the end:
+    ``messages`` (count), ``truncated``/``where``, ``lost`` (ROS 1 chunks that could
+    not be read: start, end, topics, reason), ``ros1``.
     """
     with _open_reader(Path(path)) as reader:
         conns = _select(reader, topics)
         if not conns:
             return
-        for conn, t, data in reader.messages(connections=conns, start=start_ns, stop=stop_ns):
-            yield BagMessage(conn.topic, conn.msgtype, t, data)
+        names = {c.id: c.topic for c in conns} if isinstance(reader, Ros1BagReader) else {}
+        lost_in: list = getattr(reader, "lost", [])
+        lost_out: list = report.setdefault("lost", []) if report is not None else []
+        n = 0
+        try:
+            for conn, t, data in reader.messages(
+                connections=conns, start=start_ns, stop=stop_ns
+            ):
+                while len(lost_out) < len(lost_in):  # said before the messages after it
+                    a, b, cids, why = lost_in[len(lost_out)]
+                    lost_out.append((a, b, sorted({names[c] for c in cids if c in names}), why))
+                n += 1
+                yield BagMessage(conn.topic, conn.msgtype, t, data)
+        except (sqlite3.DatabaseError, OSError, ValueError, EOFError) as exc:
+            # a ROS 2 bag cut or damaged (sqlite: "database disk image is malformed")
+            if report is None:
+                raise
+            report["truncated"] = True
+            report["where"] = f"reading stopped at a damaged part ({' '.join(str(exc).split())})"
+        finally:
+            if report is not None:
+                report["messages"] = n
+                if isinstance(reader, Ros1BagReader):
+                    report["ros1"] = True
+                    if reader.truncated:
+                        report["truncated"] = True
+                        report["where"] = (
+                            f"the file ends at byte {reader.file_size} ({reader.truncation}; "
+                            f"the last complete record ends at byte {reader.truncated_at})"
+                        )
+                    for a, b, cids, why in lost_in[len(lost_out) :]:
+                        lost_out.append((a, b, sorted({names[c] for c in cids if c in names}), why))
 
 
 @dataclass
@@ -601,12 +668,8 @@ class BagWriter:
         self.version = metadata_version(distro) if version is None else version
         self.overwrite = overwrite
         self.chunk_size = int(chunk_size)
-        if self.kind == "ros1":
-            self._temp = self.path.with_name(self.path.name + ".part")
-            self._out = self._temp
-        else:
-            self._temp = self.path.with_name(self.path.name + ".part")
-            self._out = self._temp / self.path.name
+        self._temp: Path | None = None  # created by open()
+        self._out: Path | None = None
         self._writer: Writer1 | Writer2 | None = None
         self._conns: dict[str, Any] = {}
         self._seq: dict[str, int] = {}
@@ -621,11 +684,11 @@ class BagWriter:
             raise ValueError(f"{self.path}: writer is closed")
         if self.path.exists() and not self.overwrite:
             raise FileExistsError(f"{self.path} exists already")
-        if self._temp.exists():
-            if self._temp.is_dir():
-                shutil.rmtree(self._temp)
-            else:
-                self._temp.unlink()
+        outputs.warn_leftovers(self.path)
+        # a fresh temporary folder: rosbags creates the file (ROS 1: exclusively) or the
+        # bag folder inside it, so nothing outside can be followed or overwritten
+        self._temp = outputs.create_temp_dir(self.path)
+        self._out = self._temp / self.path.name
         if self.kind == "ros1":
             w1 = Writer1(self._out)
             w1.chunk_threshold = self.chunk_size
@@ -636,7 +699,6 @@ class BagWriter:
                 w1.set_compression(fmt[self.compression])
             self._writer = w1
         else:
-            self._temp.mkdir(parents=True)
             plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
             w2 = Writer2(self._out, version=self.version, storage_plugin=plugin)
             if self.compression:
@@ -674,23 +736,25 @@ class BagWriter:
                 shutil.rmtree(self.path)
             elif self.kind == "ros2":
                 raise FileExistsError(f"{self.path} exists and is not a folder")
-        os.replace(self._out, self.path)
-        if self.kind == "ros2":
-            self._temp.rmdir()
+        assert self._out is not None and self._temp is not None
+        outputs.commit(self._out, self.path)
+        self._temp.rmdir()
         return self.path
 
     def abort(self, *, keep: bool = True) -> None:
-        """Stop without finishing; the partial output stays at ``<path>.part`` unless
-        ``keep`` is False."""
+        """Stop without finishing; the partial output stays in the temporary folder
+        (``temp_path``) unless ``keep`` is False."""
         if self._writer is not None:
             self._writer.abort()
             self._writer = None
         self._closed = True
-        if not keep:
-            if self._temp.is_dir():
-                shutil.rmtree(self._temp, ignore_errors=True)
-            else:
-                self._temp.unlink(missing_ok=True)
+        if not keep and self._temp is not None:
+            outputs.discard(self._temp)
+
+    @property
+    def temp_path(self) -> Path | None:
+        """Where the bag is being written (inside a fresh temporary folder)."""
+        return self._out
 
     def set_custom_data(self, key: str, value: str) -> None:
         """ROS 2: a ``custom_data`` entry of ``metadata.yaml``; ROS 1 bags have none

@@ -23,6 +23,7 @@ from imupipe.hookspecs import hookimpl
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import ParamError
 from imupipe.plugins._logplugins import LogSink, LogSource
+from imupipe.terminal import printable
 
 _ENCODINGS = {"cdr": 2, "ros1": 1}
 
@@ -200,6 +201,15 @@ class McapSource(LogSource):
                 feeds[key] = merger.appenders(ch.topic) if ok else None
             return feeds[key]
 
+        n_lost = 0
+
+        def sync_losses() -> None:  # damaged chunks the scan met: mask, never carry over
+            nonlocal n_lost
+            while n_lost < len(scan.lost):
+                e = scan.lost[n_lost]
+                n_lost += 1
+                merger.lose(e["topics"], e["start"], e["end"], e["reason"])
+
         try:
             last = None
             feed = None
@@ -219,6 +229,7 @@ class McapSource(LogSource):
                         k += take
                         if k >= batch_size:
                             k = 0
+                            sync_losses()
                             yield from merger.ready()
                     continue
                 ch = m[0]
@@ -232,13 +243,17 @@ class McapSource(LogSource):
                 k += 1
                 if k >= batch_size:
                     k = 0
+                    sync_losses()
                     yield from merger.ready()
+            sync_losses()
             yield from merger.finish(scan.truncated)
+            for w in scan.warnings:
+                self.ctx.log.warning("%s: %s", self.path, printable(w))
+            if scan.truncated:
+                merger.truncation = f"truncated at byte {scan.truncated_at}"
             merger.report()
         finally:
             scan.close()
-        for w in scan.warnings:
-            self.ctx.log.warning("%s: %s", self.path, w)
 
     def stats(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -268,6 +283,9 @@ class McapSinkParams(ls.LogSinkParams):
         description="also write the orientation (dcm) as tf2_msgs/msg/TFMessage on /tf "
         "(world -> frame_id, ENU world), which Foxglove's 3D panel shows as a turning frame",
     )
+    fsync: bool = ParamField(
+        False, description="fsync the file at every flush (survives a power loss too)"
+    )
 
 
 class McapSink(LogSink):
@@ -276,7 +294,7 @@ class McapSink(LogSink):
     /imu/data_raw (/imu/data with orientation when there is a dcm); mag to /imu/mag;
     temp to /imu/temperature; dcm/angles/angles2 to /imupipe/attitude. header.stamp and
     publish time are t_ns; the log time is t_host_ns when the stream has it. The file
-    is written as <path>.part and renamed when complete."""
+    is written under a temporary name and renamed when complete."""
 
     name = "mcap"
     summary = "Write MCAP (ROS 2 profile: sensor_msgs + imupipe_msgs topics)"
@@ -294,6 +312,7 @@ class McapSink(LogSink):
             chunk_size=p.chunk_size,
             compression=p.compression,
             flush_interval_s=p.flush_interval,
+            fsync=p.fsync,
             overwrite=True,
         )
         w.open()

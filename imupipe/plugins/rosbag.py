@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field as ParamField
 from ruamel.yaml import YAML
@@ -150,10 +150,18 @@ class RosbagSource(LogSource):
         wanted = {t.topic: t.msgtype for t in plan.topics}
         norm: dict[str, str | None] = {}
 
+        report: dict[str, Any] = {}
+
         def messages() -> Iterator[tuple[str, int, bytes]]:
-            gen = iter_messages(self._target, list(wanted))
+            gen = iter_messages(self._target, list(wanted), report=report)
+            lost = report.setdefault("lost", [])
+            synced = 0
             try:
                 for m in gen:
+                    while synced < len(lost):  # a chunk that could not be read: mask it
+                        a, b, topics, why = lost[synced]
+                        synced += 1
+                        merger.lose(topics or None, a, b, why)
                     mt = norm.get(m.msgtype)
                     if mt is None:
                         mt = norm[m.msgtype] = ls.norm_type(m.msgtype)
@@ -161,8 +169,27 @@ class RosbagSource(LogSource):
                         yield m.topic, m.log_time_ns, m.data
             finally:
                 gen.close()
+            for a, b, topics, why in lost[synced:]:
+                merger.lose(topics or None, a, b, why)
 
-        yield from ls.merge_messages(messages(), merger)
+        def truncated() -> bool:
+            if not report.get("truncated"):
+                return False
+            merger.truncation = report.get("where", "truncated")
+            self.ctx.log.warning(
+                "%s: the bag is cut short: %s; recovered %d complete message%s%s",
+                self.path,
+                report.get("where", "it ends early"),
+                report.get("messages", 0),
+                "" if report.get("messages", 0) == 1 else "s",
+                " (ROS 1 bags carry no checksums: damage inside a message cannot be "
+                "detected)"
+                if report.get("ros1")
+                else "",
+            )
+            return True
+
+        yield from ls.merge_messages(messages(), merger, truncated)
 
 
 class RosbagSinkParams(ls.LogSinkParams):
@@ -191,7 +218,7 @@ class RosbagSink(LogSink):
     """Writes a ROS 1 .bag or a ROS 2 bag folder with the topics of interfaces.md §5
     (the same as the mcap sink), ROS 1 / ROS 2 message definitions embedded. The bag
     time is t_host_ns when the stream has it, else t_ns; header stamps are t_ns. The
-    output appears only when complete (written as <path>.part, then renamed)."""
+    output appears only when complete (written under a temporary name, then renamed)."""
 
     name = "rosbag"
     summary = "Write a ROS 1 .bag or a ROS 2 bag folder (sqlite3 or mcap storage)"
@@ -207,6 +234,7 @@ class RosbagSink(LogSink):
         if self.kind == "ros2" and comp in ("lz4", "bz2"):
             raise ParamError("compression", f"ROS 2 bags compress with zstd, not {comp}")
         self.compression = "default" if comp is None else (None if comp == "none" else comp)
+        self.folder_output = self.kind == "ros2"  # a ROS 2 bag is a folder
         if self.path.is_dir():
             if self.kind == "ros1":
                 raise ParamError("path", f"{self.path} is a folder, not a .bag file")

@@ -19,7 +19,7 @@ def _modules_after(argv: list[str]) -> set[str]:
     code = (
         "import sys\n"
         f"sys.argv = ['imupipe', *{argv!r}]\n"
-        "from imupipe.cli import main\n"
+        "from imupipe.cli.entry import main\n"
         "try:\n    main()\nexcept SystemExit:\n    pass\n"
         f"print('loaded:' + ','.join(m for m in {HEAVY!r} if m in sys.modules))\n"
     )
