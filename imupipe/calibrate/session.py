@@ -107,7 +107,7 @@ def _subset(rec: Recording, keep: np.ndarray) -> Recording:
 
 def load_recording(path: Path, max_samples: int = MAX_SAMPLES) -> Recording:
     """Read a log (canonical CSV, MCAP, ROS 1 or ROS 2 bag) through imupipe's sources."""
-    from imupipe.cli.convert import detect_format
+    from imupipe.formats.detect import detect_format
     from imupipe.pipeline.batch import Batch
     from imupipe.pipeline.build import ParamError
     from imupipe.pipeline.plugin import NodeContext

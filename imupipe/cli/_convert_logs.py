@@ -1,6 +1,6 @@
 """The parts of ``imupipe convert`` that are about ROS logs (bag, ros2, mcap).
 
-- :func:`run_copy`: log -> log, every topic (:mod:`imupipe.formats.log_copy`).
+- :func:`run_copy`: log -> log, every topic (:mod:`imupipe.logs.topic_copy`).
 - :func:`stream_params`: the source parameters of the IMU stream path (``--imu-topic``,
   ``--time``, ``--strict``) when a log is read into a CSV (or with ``--fields``).
 - :func:`report_left_out`: the one warning (or, with ``--strict``, the error) that
@@ -45,7 +45,7 @@ def run_copy(
     """Copy every selected topic of a bag / ROS 2 bag / MCAP file to another."""
     import time as _time
 
-    from imupipe.formats.log_copy import copy_log
+    from imupipe.logs.topic_copy import copy_log
     from imupipe.pipeline.build import ParamError
     from imupipe.plugins.trim import parse_time
 
@@ -86,7 +86,7 @@ def stream_params(
     src_fmt: str, imu_topic: str | None, time: str | None, strict: bool
 ) -> dict[str, Any]:
     """Source parameters for reading a log as one IMU stream."""
-    from imupipe.cli.convert import LOG_FORMATS
+    from imupipe.formats.detect import LOG_FORMATS
 
     if src_fmt not in LOG_FORMATS:
         if imu_topic is not None or time is not None:

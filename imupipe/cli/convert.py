@@ -14,80 +14,21 @@ import typer
 
 from imupipe.cli.common import err, guarded
 from imupipe.errors import ConfigError, DataError, GraphError
+from imupipe.formats.detect import (
+    LOG_FORMATS,
+    SINK_PLUGIN,
+    SOURCE_PLUGIN,
+    check_format,
+    detect_format,
+    output_format,
+)
 from imupipe.pipeline.build import ParamError, build_graph, same_file
 from imupipe.pipeline.executor import DEFAULT_BATCH_SIZE, run_graph
 from imupipe.pipeline.graph import GraphSpec, NodeSpec
 from imupipe.pipeline.progress import Progress
 from imupipe.pipeline.yamlpos import NOWHERE
 
-FORMATS = ("csv", "mcap", "bag", "ros2")
-LOG_FORMATS = ("mcap", "bag", "ros2")  # copied topic by topic (imupipe.formats.log_copy)
 ROS2_DISTROS = ("humble", "iron", "jazzy", "rolling")
-_SOURCE = {"csv": "csv", "mcap": "mcap", "bag": "rosbag", "ros2": "rosbag"}
-_SINK = {"csv": "csv", "mcap": "mcap", "bag": "rosbag", "ros2": "rosbag"}
-_SUFFIX = {".csv": "csv", ".mcap": "mcap", ".bag": "bag", ".db3": "ros2"}
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
-#: formats that are read, not written (flight logs), by their first bytes
-READ_ONLY = {b"ULog\x01\x12\x35": "ulog", b"\xa3\x95\x80": "dataflash"}  # .ulg, .bin
-_SOURCE.update({fmt: fmt for fmt in READ_ONLY.values()})
-
-
-def _check_format(value: str | None, option: str) -> str | None:
-    if value is None:
-        return None
-    v = value.strip().lower()
-    aliases = {"ros1": "bag", "rosbag": "bag", "rosbag2": "ros2"}
-    v = aliases.get(v, v)
-    readable = (*FORMATS, *READ_ONLY.values()) if option == "--from" else FORMATS
-    if v not in readable:
-        raise ConfigError(f"{option} {value!r}: use one of {', '.join(readable)}")
-    return v
-
-
-def detect_format(path: Path) -> str:
-    """The format of an existing log: its signature (MCAP, ROS 1 bag, SQLite), else
-    its name, else a canonical CSV header."""
-    if path.is_dir():
-        if (path / "metadata.yaml").is_file() or any(
-            p.suffix in (".db3", ".mcap") for p in path.iterdir()
-        ):
-            return "ros2"
-        raise ConfigError(f"{path} is a folder but not a ROS 2 bag (no metadata.yaml)")
-    if not path.exists():
-        raise ConfigError(f"no such file or folder: {path}")
-    try:
-        with path.open("rb") as f:
-            head = f.read(64)
-    except OSError as exc:
-        raise DataError(f"cannot read {path}: {exc.strerror}") from None
-    # a binary signature is certain; then the name; then a canonical CSV header
-    if head.startswith(_MCAP_MAGIC):
-        return "mcap"
-    if head.startswith(b"#ROSBAG V2.0"):
-        return "bag"
-    if head.startswith(b"SQLite format 3\x00"):
-        return "ros2"
-    for magic, fmt in READ_ONLY.items():
-        if head.startswith(magic):
-            return fmt
-    if path.name.lower().endswith(".csv.gz"):
-        return "csv"
-    if path.suffix.lower() in _SUFFIX:
-        return _SUFFIX[path.suffix.lower()]
-    text = head.lstrip(b"\xef\xbb\xbf")
-    if text.startswith(b"t_ns"):
-        return "csv"
-    raise ConfigError(f"cannot tell the format of {path}; give --from ({', '.join(FORMATS)})")
-
-
-def output_format(path: Path) -> str:
-    suffix = path.suffix.lower()
-    if suffix in (".csv", ".mcap", ".bag"):
-        return suffix[1:]
-    raise ConfigError(
-        f"cannot tell the output format of {path} from its name; give --to "
-        f"({', '.join(FORMATS)}; a ROS 2 bag folder is --to ros2)"
-    )
 
 
 def _inside(child: Path, parent: Path) -> bool:
@@ -109,11 +50,11 @@ def _probe(fmt: str, path: Path) -> None:
     """A log without IMU topics is a data problem (exit 1), said in one sentence."""
     try:
         if fmt == "mcap":
-            from imupipe.plugins.mcapfile import mcap_inventory
+            from imupipe.logs.inventory import mcap_inventory
 
             inv = mcap_inventory(path)
         elif fmt in ("bag", "ros2"):
-            from imupipe.plugins.rosbag import bag_inventory
+            from imupipe.logs.inventory import bag_inventory
 
             inv, _ = bag_inventory(path)
         else:
@@ -168,7 +109,7 @@ def build_convert_graph(
     if strict:  # any loss the reader meets is an error: nothing is written
         src_params["strict"] = True
     spec.nodes["input"] = NodeSpec(
-        "input", "source", NOWHERE, plugin=_SOURCE[src_fmt], params=src_params
+        "input", "source", NOWHERE, plugin=SOURCE_PLUGIN[src_fmt], params=src_params
     )
     upstream = "input"
     if start is not None or end is not None:
@@ -192,7 +133,7 @@ def build_convert_graph(
         "output",
         "sink",
         NOWHERE,
-        plugin=_SINK[dst_fmt],
+        plugin=SINK_PLUGIN[dst_fmt],
         inputs=[(upstream, NOWHERE)],
         params=sink_params,
     )
@@ -281,8 +222,8 @@ def convert(
     """
 
     def go() -> None:
-        src_fmt = _check_format(from_, "--from") or detect_format(src)
-        dst_fmt = _check_format(to, "--to") or output_format(dst)
+        src_fmt = check_format(from_, "--from") or detect_format(src)
+        dst_fmt = check_format(to, "--to") or output_format(dst)
         if storage is not None and storage not in ("sqlite3", "mcap"):
             raise ConfigError(f"--storage {storage!r}: use sqlite3 or mcap")
         if ros2_distro is not None and ros2_distro not in ROS2_DISTROS:

@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 import typer
 
 from imupipe.cli.common import guarded
-from imupipe.cli.convert import _SOURCE, detect_format
+from imupipe.formats.detect import SOURCE_PLUGIN, detect_format
 from imupipe.pipeline.build import build_graph
 from imupipe.pipeline.executor import run_graph
 from imupipe.pipeline.graph import GraphSpec, NodeSpec
@@ -39,7 +39,7 @@ def truth_source(path: Path) -> tuple[dict, str]:
                 "columns": columns,
             }
             return {"plugin": "csv", **params}, "quat_enu"
-    return {"plugin": _SOURCE[fmt], "path": str(path)}, "dcm"
+    return {"plugin": SOURCE_PLUGIN[fmt], "path": str(path)}, "dcm"
 
 
 def build_evaluate_graph(
@@ -48,7 +48,7 @@ def build_evaluate_graph(
     spec = GraphSpec(file="imupipe evaluate", base_dir=Path.cwd())
     est_fmt = detect_format(estimate)
     spec.nodes["estimate"] = NodeSpec(
-        "estimate", "source", NOWHERE, plugin=_SOURCE[est_fmt], params={"path": str(estimate)}
+        "estimate", "source", NOWHERE, plugin=SOURCE_PLUGIN[est_fmt], params={"path": str(estimate)}
     )
     params, truth_field = truth_source(truth)
     plugin = params.pop("plugin")

@@ -16,8 +16,8 @@ import numpy as np
 import typer
 
 from imupipe.cli.common import guarded
-from imupipe.cli.convert import FORMATS, READ_ONLY, _check_format, detect_format
 from imupipe.errors import ConfigError, DataError
+from imupipe.formats.detect import FORMATS, READ_ONLY, check_format, detect_format
 from imupipe.formats.mcap_info import (
     GAP_FACTOR,
     fmt_num,
@@ -275,7 +275,7 @@ def info(
     """
 
     def go() -> None:
-        fmt = _check_format(from_, "--from") or detect_format(log)
+        fmt = check_format(from_, "--from") or detect_format(log)
         column_map = None
         if columns is not None:
             if fmt != "csv":

@@ -32,7 +32,7 @@ def detect_format(log: Path) -> str:
     """The log's format (csv, mcap, bag, ros2): the same detection as ``imupipe convert``
     (file name, else the first bytes), with a fallback on the file name."""
     try:
-        from imupipe.cli.convert import detect_format as detect
+        from imupipe.formats.detect import detect_format as detect
     except ImportError:  # pragma: no cover - convert is part of imupipe
         detect = None
     if detect is not None:

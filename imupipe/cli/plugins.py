@@ -80,7 +80,7 @@ def show(
         registry = load_registry()
         found = [p for p in registry.find(name) if kind is None or p.kind == kind]
         if not found:
-            from imupipe.registry import did_you_mean
+            from imupipe.text import did_you_mean
 
             names = sorted({p.name for p in registry.all()})
             hint = did_you_mean(name, names)

@@ -29,7 +29,7 @@ RESOURCE = "imupipe"
 
 
 class Executor(Protocol):
-    """Runs jobs of :func:`~imupipe.pipeline.batchrun.plan_jobs` somewhere."""
+    """Runs jobs of :func:`~imupipe.fleet.batchrun.plan_jobs` somewhere."""
 
     #: how many runs go at once (for the summary)
     workers: int
@@ -48,7 +48,7 @@ class Executor(Protocol):
 
 
 def _failed(job: dict[str, Any], error: str) -> Result:
-    from imupipe.pipeline.batchrun import failed_result
+    from imupipe.fleet.batchrun import failed_result
 
     return failed_result(job, error)
 

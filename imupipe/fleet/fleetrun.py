@@ -66,8 +66,8 @@ def run_fleet(
 ) -> Outcome:
     """Run ``graph`` once per input; raises ``ConfigError`` (exit 2) before anything runs
     for a binding problem, ``KeyboardInterrupt`` after saving the manifest."""
+    from imupipe.fleet.batchrun import plan_jobs, summarise
     from imupipe.fleet.executors import make_executor, parse_executor
-    from imupipe.pipeline.batchrun import plan_jobs, summarise
 
     parse_executor(executor)
     found = locations.expand(list(patterns))

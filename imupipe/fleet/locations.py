@@ -103,7 +103,7 @@ def _version(info: dict[str, Any]) -> str | None:
 def expand(patterns: list[str] | tuple[str, ...]) -> list[Found]:
     """The files matching the glob patterns (``**`` recurses), sorted, without repeats.
     Raises ``EachError`` for a pattern that matches nothing."""
-    from imupipe.pipeline.batchrun import EachError
+    from imupipe.fleet.batchrun import EachError
 
     found: list[Found] = []
     seen: set[str] = set()

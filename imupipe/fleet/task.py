@@ -1,7 +1,7 @@
 """The per-file task every executor runs: :func:`run_task` (a local process pool and a
 Dask cluster run the very same function).
 
-It wraps :func:`imupipe.pipeline.batchrun.run_job` with what a worker elsewhere needs:
+It wraps :func:`imupipe.fleet.batchrun.run_job` with what a worker elsewhere needs:
 a remote input is first copied to a local temporary file, remote outputs are written
 locally and uploaded once the run succeeded (:mod:`.locations`), and the result says
 which worker ran it and the size of every output (``--skip-existing`` checks them).
@@ -67,11 +67,11 @@ def _one_line(exc: BaseException) -> str:
 
 
 def run_task(job: dict[str, Any]) -> dict[str, Any]:
-    """Run one job of :func:`~imupipe.pipeline.batchrun.plan_jobs` wherever this is
+    """Run one job of :func:`~imupipe.fleet.batchrun.plan_jobs` wherever this is
     called; returns :func:`run_job`'s result plus ``worker`` and ``output_sizes``, with
     the job's own input and output locations (URLs stay URLs). Raises
     :class:`TransientIOError` for a retryable I/O error, nothing else."""
-    from imupipe.pipeline.batchrun import run_job
+    from imupipe.fleet.batchrun import run_job
 
     paths: dict[str, str] = job["paths"]
     remote = {k: v for k, v in paths.items() if locations.is_remote(v)}
@@ -134,7 +134,7 @@ def _finish(
 def _io_failure(job: dict[str, Any], message: str, exc: BaseException) -> dict[str, Any]:
     if is_transient(exc):
         raise TransientIOError(message) from None
-    from imupipe.pipeline.batchrun import failed_result
+    from imupipe.fleet.batchrun import failed_result
 
     result = failed_result(job, message)
     result["worker"] = worker_name()

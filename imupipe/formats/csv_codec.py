@@ -193,7 +193,7 @@ class ChunkParser:
         if lines is None:
             lines = data.count(b"\n")
         if compiled and lines and self.all_int and len(self.delimiter) == 1:
-            from imupipe.algorithm.dcm import jit_kernel
+            from imupipe._jit import jit_kernel
 
             # The kernel refuses blank lines itself (no has_blank_lines scan needed).
             out = np.empty((lines, self.width), np.int64)
@@ -483,7 +483,7 @@ class RowBlock:
 
     def render(self) -> memoryview:
         """The CSV lines (a view of a new buffer)."""
-        from imupipe.algorithm.dcm import jit_kernel
+        from imupipe._jit import jit_kernel
         from imupipe.formats import csv_kernels as k
 
         n, cells = len(self.t_ns), len(self.plan)

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from imupipe.algorithm.dcm import auto_backend, jit_kernel
+from imupipe._jit import auto_backend, jit_kernel
 
 MAGIC = b"\xa3\x95"
 FMT_TYPE = 0x80

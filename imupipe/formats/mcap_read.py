@@ -905,7 +905,7 @@ class McapScan:
 
     def _chunk_blocks(self, data: bytes, rec_off: int, partial: bool) -> Iterator[Any]:
         """:meth:`_chunk_messages` as :class:`MessageBlock` runs (``blocks=True``)."""
-        from imupipe.algorithm.dcm import jit_kernel
+        from imupipe._jit import jit_kernel
 
         buf = np.frombuffer(data, np.uint8)
         most = len(data) // 9 + 1

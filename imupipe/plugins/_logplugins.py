@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from imupipe import outputs
-from imupipe.formats import log_streams as ls
+from imupipe.logs import streams as ls
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.plugin import Sink, Source
 from imupipe.pipeline.schema import Schema

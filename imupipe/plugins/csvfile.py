@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import Field as ParamField
 
 from imupipe import outputs
-from imupipe.algorithm.dcm import auto_backend
+from imupipe._jit import auto_backend
 from imupipe.errors import DataError, SchemaMismatch
 from imupipe.formats.csv_codec import (
     TIME_TEXT,
@@ -118,7 +118,7 @@ class CsvSource(Source):
 
         def find(name: str, param: str) -> int:
             if name not in index:
-                from imupipe.registry import did_you_mean
+                from imupipe.text import did_you_mean
 
                 hint = did_you_mean(name, list(index))
                 raise ParamError(

@@ -39,10 +39,10 @@ import numpy as np
 import orjson
 from pydantic import Field as P
 
-from imupipe.formats import log_streams as ls
 from imupipe.formats import ros_codec as rc
 from imupipe.formats import transforms as tf
 from imupipe.hookspecs import hookimpl
+from imupipe.logs import streams as ls
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import ParamError
 from imupipe.pipeline.params import Params

@@ -1,153 +1,30 @@
 """The ``mcap`` source and sink: MCAP files, ROS 2 profile (interfaces.md §5, docs/formats.md).
 
 The topic <-> field mapping, the join of several topics into one stream and the write
-plan are shared with the ``rosbag`` plugins (:mod:`imupipe.formats.log_streams`); this
+plan are shared with the ``rosbag`` plugins (:mod:`imupipe.logs.streams`); this
 module only knows how to look into an MCAP file and how to stream its messages.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import Field as ParamField
 
-from imupipe.algorithm.dcm import auto_backend
+from imupipe._jit import auto_backend
 from imupipe.errors import SchemaMismatch
-from imupipe.formats import log_streams as ls
 from imupipe.formats import transforms as tf
-from imupipe.formats.mcap_read import Channel, McapError, McapScan, MessageBlock
+from imupipe.formats.mcap_read import Channel, McapScan, MessageBlock
 from imupipe.formats.mcap_write import McapLogWriter
 from imupipe.hookspecs import hookimpl
+from imupipe.logs import streams as ls
+from imupipe.logs.inventory import MCAP_ENCODINGS, mcap_inventory
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import ParamError
 from imupipe.plugins._logplugins import LogSink, LogSource
 from imupipe.terminal import printable
-
-_ENCODINGS = {"cdr": 2, "ros1": 1}
-
-
-def _summary(path: Path) -> Any | None:
-    """The summary section (schemas, channels, statistics) via the mcap package, or None."""
-    from mcap.reader import make_reader
-
-    try:
-        with path.open("rb") as f:
-            return make_reader(f).get_summary()
-    except Exception:  # no/partial summary, truncated file: the scan decides
-        return None
-
-
-def _channel_topic(
-    topic: str, encoding: str, metadata: Mapping[str, str], schema: Any | None
-) -> ls.LogTopic:
-    """A LogTopic for one channel (schema: anything with .name/.encoding/.data)."""
-    msgtype = ls.norm_type(schema.name) if schema is not None else None
-    t = ls.LogTopic(topic, msgtype)
-    if schema is None:
-        t.reason = "its channel has no schema"
-    elif msgtype not in ls.rc.SUPPORTED_MSGTYPES:
-        t.reason = f"{schema.name} is not an IMU message type"
-    elif encoding not in _ENCODINGS:
-        t.reason = f"message encoding {encoding!r} (imupipe decodes cdr and ros1)"
-    elif (
-        msgtype.startswith(ls.msgs.PACKAGE + "/")
-        and schema.data
-        and not ls.same_definition(bytes(schema.data).decode("utf-8", "replace"), msgtype)
-    ):
-        t.reason = f"its {msgtype} schema differs from imupipe's definition"
-    else:
-        t.ros_version = _ENCODINGS[encoding]
-    fields = metadata.get(ls.META_FIELDS)
-    if fields is not None:
-        t.recorded = tuple(f for f in fields.split(",") if f)
-    return t
-
-
-def mcap_inventory(path: Path) -> ls.LogInventory:
-    """Topics, types and counts of an MCAP file: the summary if there is one, plus a
-    bounded scan from the start (channels, and a peek at the first messages of IMU
-    topics that imupipe did not write)."""
-    inv = ls.LogInventory(str(path), "mcap", {})
-    summary = _summary(path)
-    recorded_schema: list | None = None
-    by_channel: dict[int, ls.LogTopic] = {}
-
-    def add(cid: int, topic: str, encoding: str, metadata, schema) -> ls.LogTopic:
-        nonlocal recorded_schema
-        t = _channel_topic(topic, encoding, metadata, schema)
-        have = inv.topics.get(topic)
-        if have is None or (not have.is_imu and t.decodable):
-            inv.topics[topic] = t
-        elif have.msgtype != t.msgtype and t.decodable:
-            inv.warnings.append(
-                f"topic {topic!r} has channels of types {have.msgtype} and {t.msgtype}; "
-                f"reading the {have.msgtype} ones"
-            )
-        if recorded_schema is None:
-            recorded_schema = ls.parse_schema_meta(metadata.get(ls.META_SCHEMA))
-        by_channel[cid] = inv.topics[topic]
-        return inv.topics[topic]
-
-    counts_known = False
-    if summary is not None and summary.channels:
-        for cid, ch in summary.channels.items():
-            add(cid, ch.topic, ch.message_encoding, ch.metadata, summary.schemas.get(ch.schema_id))
-        if summary.statistics is not None:
-            counts_known = True
-            for cid, k in summary.statistics.channel_message_counts.items():
-                if cid in by_channel:
-                    t = by_channel[cid]
-                    t.count = (t.count or 0) + k
-    need_peek = {t.topic for t in inv.topics.values() if t.is_imu and t.recorded is None}
-    complete = summary is not None and bool(summary.channels)
-    if complete and not need_peek:
-        if not counts_known:
-            for t in inv.topics.values():
-                t.count = None
-        inv.recorded_schema = recorded_schema
-        return inv
-
-    # bounded scan from the start
-    try:
-        scan = McapScan(path, topics=None if not complete else need_peek)
-    except McapError as exc:
-        raise ParamError("path", str(exc)) from None
-    counted: dict[str, int] = {}
-    seen: dict[int, ls.LogTopic | None] = {}
-    n = 0
-    try:
-        for m in scan:
-            ch: Channel = m[0]
-            counted[ch.topic] = counted.get(ch.topic, 0) + 1
-            key = id(ch)
-            if key not in seen:
-                if ch.id not in by_channel:
-                    add(ch.id, ch.topic, ch.message_encoding, ch.metadata, m[1])
-                t = inv.topics[ch.topic]
-                same = m[1] is not None and ls.norm_type(m[1].name) == t.msgtype
-                seen[key] = t if same and t.recorded is None and t.is_imu else None
-            t = seen[key]
-            if t is not None and len(t.sample) < ls.PEEK_MESSAGES:
-                t.sample.append(m[5])
-            n += 1
-            if n >= ls.SCAN_LIMIT:
-                break
-            if complete and all(len(inv.topics[x].sample) >= ls.PEEK_MESSAGES for x in need_peek):
-                break
-        for cid, ch in scan.channels.items():  # channels without messages (so far)
-            if cid not in by_channel:
-                add(cid, ch.topic, ch.message_encoding, ch.metadata, scan.schemas.get(ch.schema_id))
-        done = scan.done
-    finally:
-        scan.close()
-    if not counts_known:
-        for topic, t in inv.topics.items():
-            t.count = counted.get(topic, 0) if done and not complete else None
-    inv.complete = complete or done
-    inv.recorded_schema = recorded_schema
-    return inv
 
 
 class McapSourceParams(ls.LogSourceParams):
@@ -196,7 +73,7 @@ class McapSource(LogSource):
                     want is not None
                     and sch is not None
                     and ls.norm_type(sch.name) == want[0]
-                    and _ENCODINGS.get(ch.message_encoding) == want[1]
+                    and MCAP_ENCODINGS.get(ch.message_encoding) == want[1]
                 )
                 feeds[key] = merger.appenders(ch.topic) if ok else None
             return feeds[key]

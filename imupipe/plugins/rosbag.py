@@ -1,7 +1,7 @@
 """The ``rosbag`` source and sink: ROS 1 ``.bag`` files and ROS 2 bag folders.
 
 Same topics, types and field mapping as the ``mcap`` plugins (interfaces.md §5; the
-shared logic is :mod:`imupipe.formats.log_streams`); the bag I/O is
+shared logic is :mod:`imupipe.logs.streams`); the bag I/O is
 :mod:`imupipe.formats.rosbag_io` (rosbags underneath, sqlite3 or mcap storage).
 """
 
@@ -12,108 +12,16 @@ from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import Field as ParamField
-from ruamel.yaml import YAML
 
 from imupipe.errors import SchemaMismatch
-from imupipe.formats import log_streams as ls
 from imupipe.formats import transforms as tf
-from imupipe.formats.rosbag_io import BagWriter, bag_topics, iter_messages
+from imupipe.formats.rosbag_io import BagWriter, iter_messages
 from imupipe.hookspecs import hookimpl
+from imupipe.logs import streams as ls
+from imupipe.logs.inventory import bag_inventory
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.build import ParamError
 from imupipe.plugins._logplugins import LogSink, LogSource
-
-_STORAGE_SUFFIXES = (".db3", ".mcap")
-
-
-def resolve_bag(path: Path) -> tuple[str, Path, dict[str, str]]:
-    """(kind "bag"/"ros2", what rosbags opens, ROS 2 custom_data) of a bag path.
-
-    A ROS 2 bag folder needs ``metadata.yaml``; a folder without it but with exactly
-    one storage file (``*.db3`` / ``*.mcap``) is read from that file."""
-    if path.is_dir():
-        meta = path / "metadata.yaml"
-        if meta.is_file():
-            custom: dict[str, str] = {}
-            try:
-                doc = YAML(typ="safe").load(meta.read_text(encoding="utf-8")) or {}
-                info = doc.get("rosbag2_bagfile_information", {}) or {}
-                custom = {str(k): str(v) for k, v in (info.get("custom_data") or {}).items()}
-            except Exception:  # a broken metadata.yaml: rosbags reports it when opening
-                pass
-            return "ros2", path, custom
-        files = sorted(p for p in path.iterdir() if p.suffix in _STORAGE_SUFFIXES)
-        if len(files) == 1:
-            return "ros2", files[0], {}
-        if not files:
-            raise ParamError("path", f"{path} is a folder without metadata.yaml: not a ROS 2 bag")
-        raise ParamError(
-            "path",
-            f"{path} has no metadata.yaml and {len(files)} storage files; "
-            "recreate it with 'ros2 bag reindex'",
-        )
-    if not path.exists():
-        raise ParamError("path", f"no such file or folder: {path}")
-    if path.suffix in _STORAGE_SUFFIXES:
-        return "ros2", path, {}
-    with path.open("rb") as f:
-        head = f.read(13)
-    if path.suffix == ".bag" or head == b"#ROSBAG V2.0\n":
-        return "bag", path, {}
-    raise ParamError("path", f"{path} is neither a ROS 1 .bag file nor a ROS 2 bag folder")
-
-
-def bag_inventory(path: Path) -> tuple[ls.LogInventory, Path]:
-    """The topics of a bag (counts from its index/metadata) and the path to open."""
-    kind, target, custom = resolve_bag(path)
-    ros_version = 1 if kind == "bag" else 2
-    try:
-        topics = bag_topics(target)
-    except (OSError, ValueError, KeyError) as exc:
-        raise ParamError("path", f"{path}: cannot read the bag ({exc})") from None
-    except Exception as exc:  # rosbags' ReaderError and friends
-        raise ParamError("path", f"{path}: cannot read the bag ({exc})") from None
-    inv = ls.LogInventory(str(path), kind, {})
-    recorded_topics: dict[str, list[str]] = {}
-    if ls.META_TOPICS in custom:
-        try:
-            import json
-
-            recorded_topics = {
-                str(k): list(v) for k, v in json.loads(custom[ls.META_TOPICS]).items()
-            }
-        except (ValueError, TypeError, AttributeError):
-            recorded_topics = {}
-    inv.recorded_schema = ls.parse_schema_meta(custom.get(ls.META_SCHEMA))
-    for name, bt in topics.items():
-        msgtype = ls.norm_type(bt.msgtype)
-        t = ls.LogTopic(name, msgtype, count=bt.count)
-        if msgtype not in ls.rc.SUPPORTED_MSGTYPES:
-            t.reason = f"{bt.msgtype} is not an IMU message type"
-        elif not bt.decodable:
-            t.reason = f"its {msgtype} definition differs from imupipe's"
-        else:
-            t.ros_version = ros_version
-        if name in recorded_topics:
-            t.recorded = tuple(recorded_topics[name])
-        inv.topics[name] = t
-    need = {t.topic for t in inv.topics.values() if t.is_imu and t.recorded is None}
-    if need:
-        n = 0
-        gen = iter_messages(target, need)
-        try:
-            for m in gen:
-                t = inv.topics[m.topic]
-                if len(t.sample) < ls.PEEK_MESSAGES and ls.norm_type(m.msgtype) == t.msgtype:
-                    t.sample.append(bytes(m.data))
-                n += 1
-                if n >= ls.SCAN_LIMIT or all(
-                    len(inv.topics[x].sample) >= ls.PEEK_MESSAGES for x in need
-                ):
-                    break
-        finally:
-            gen.close()
-    return inv, target
 
 
 class RosbagSourceParams(ls.LogSourceParams):

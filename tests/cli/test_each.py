@@ -8,7 +8,7 @@ import shutil
 
 import pytest
 
-from imupipe.pipeline.batchrun import EachError, plan_jobs, run_job
+from imupipe.fleet.batchrun import EachError, plan_jobs, run_job
 from tests.conftest import REPO, run_cli
 
 RAW = REPO / "examples" / "data" / "synth-a.raw.csv"

@@ -10,7 +10,7 @@ import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag1 import Writer
 
-from imupipe.formats.log_streams import stamp_problem
+from imupipe.logs.streams import stamp_problem
 from tests.cli.test_convert import imupipe
 from tests.conftest import DATA
 

@@ -17,16 +17,17 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from imupipe.errors import GraphError
-from imupipe.formats import log_streams as ls
 from imupipe.formats import ros_codec as rc
 from imupipe.formats.csv_codec import format_rows, header_line
 from imupipe.formats.mcap_read import McapScan
 from imupipe.formats.mcap_write import ros2_schema
 from imupipe.formats.msgs import typestore
+from imupipe.logs import streams as ls
+from imupipe.logs.inventory import mcap_inventory
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.plugin import NodeContext
 from imupipe.pipeline.schema import FLOAT, INT, Field, Schema, canonical_field
-from imupipe.plugins.mcapfile import McapSink, McapSinkParams, mcap_inventory
+from imupipe.plugins.mcapfile import McapSink, McapSinkParams
 from imupipe.testing import run_yaml
 from tests.conftest import DATA
 

@@ -30,7 +30,7 @@ from typing import Any
 
 from imupipe.errors import ConfigError, DataError
 
-log = logging.getLogger("imupipe.formats.log_copy")
+log = logging.getLogger("imupipe.logs.topic_copy")
 
 __all__ = ["CopyReport", "SourceTopic", "copy_log", "list_topics"]
 
@@ -129,7 +129,7 @@ class _Ros2Source(_Source):
 
         self.reader = Reader(path)
         self.reader.open()
-        from imupipe.plugins.rosbag import resolve_bag
+        from imupipe.logs.inventory import resolve_bag
 
         self.custom = resolve_bag(path)[2]
         self.topics = {}
@@ -179,9 +179,9 @@ class _McapSource(_Source):
         self.topics = {}
         self.skipped: dict[str, str] = {}
         self._scan_cls = McapScan
-        from imupipe.plugins.mcapfile import _summary
+        from imupipe.logs.inventory import mcap_summary
 
-        summary = _summary(path)
+        summary = mcap_summary(path)
         if summary is not None and summary.channels:
             counts = summary.statistics.channel_message_counts if summary.statistics else {}
             for cid, ch in summary.channels.items():
@@ -503,7 +503,7 @@ def _imupipe_meta(src: _Source) -> tuple[str | None, dict[str, str]]:
     ``(schema JSON or None, {topic: comma-separated fields})``."""
     import json
 
-    from imupipe.formats import log_streams as ls
+    from imupipe.logs import streams as ls
 
     schema = src.custom.get(ls.META_SCHEMA)
     fields: dict[str, str] = {}
@@ -524,7 +524,7 @@ def _imupipe_meta(src: _Source) -> tuple[str | None, dict[str, str]]:
 
 class _McapOut:
     def __init__(self, path: Path, topics, target, types, src):
-        from imupipe.formats import log_streams as ls
+        from imupipe.logs import streams as ls
 
         schema_json, fields = _imupipe_meta(src)
         from imupipe.formats.mcap_write import McapLogWriter
@@ -611,7 +611,7 @@ class _BagOut:
         if dst_fmt == "ros2":
             import json
 
-            from imupipe.formats import log_streams as ls
+            from imupipe.logs import streams as ls
 
             custom = dict(src.custom)
             schema_json, fields = _imupipe_meta(src)

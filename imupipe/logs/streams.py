@@ -54,7 +54,7 @@ __all__ = [
     "plan_write",
 ]
 
-log = logging.getLogger("imupipe.formats.log_streams")
+log = logging.getLogger("imupipe.logs.streams")
 
 IMU, MAG, TEMP, RAW, ATT = rc.IMU, rc.MAG, rc.TEMP, rc.RAW, rc.ATT
 
@@ -355,7 +355,7 @@ def _choose_topics(inv: LogInventory, p: LogSourceParams) -> dict[str, LogTopic]
         if value is not None:
             t = inv.topics.get(value)
             if t is None:
-                from imupipe.registry import did_you_mean
+                from imupipe.text import did_you_mean
 
                 hint = did_you_mean(value, list(inv.topics))
                 raise ParamError(
