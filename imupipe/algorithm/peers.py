@@ -41,7 +41,7 @@ import math
 
 import numpy as np
 
-from imupipe.algorithm.quaternion import quat_from_rotmat, rotmat_from_quat
+from imupipe.algorithm.quaternion import dcm_nwu_from_quat_enu, quat_from_rotmat, rotmat_from_quat
 
 from .dcm import initial_dcm
 
@@ -59,7 +59,6 @@ MADGWICK_BROAD_BETA = 0.12
 _EXTRA_HINT = "install the optional dependencies with: pip install 'imupipe[estimators]'"
 
 # NWU coordinates from ENU coordinates.
-_ENU_TO_NWU = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _import(name: str):
@@ -156,7 +155,7 @@ class VQFStream:
         else:
             q = self._filter.updateBatch(g, a)["quat6D"]
         self.samples += n
-        return np.swapaxes(_ENU_TO_NWU @ rotmat_from_quat(q), -1, -2)
+        return dcm_nwu_from_quat_enu(q)
 
 
 def vqf_dcm(
@@ -187,7 +186,7 @@ def vqf_dcm(
         ts = float(np.median(np.diff(t))) / 1e9
     out = vqf.offlineVQF(g, a, m, float(ts), params or None)
     q = out["quat9D"] if m is not None else out["quat6D"]
-    return np.swapaxes(_ENU_TO_NWU @ rotmat_from_quat(q), -1, -2)
+    return dcm_nwu_from_quat_enu(q)
 
 
 # --------------------------------------------------------------------------- Madgwick

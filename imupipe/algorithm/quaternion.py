@@ -1,14 +1,27 @@
-"""Quaternions (scalar first) and rotation matrices, row-wise on numpy arrays.
+"""Quaternions (scalar first), rotation matrices and the NWU/ENU world frames, row-wise
+on numpy arrays: the one home of this maths.
 
-Shared by the peer estimators (imupipe.algorithm.peers) and the BROAD evaluation
-(imupipe.evaluation.broad).
+Used by the peer estimators (imupipe.algorithm.peers), the BROAD evaluation
+(imupipe.evaluation.broad), the ROS orientation fields (imupipe.formats.ros_codec) and
+the transforms written for Foxglove (imupipe.formats.transforms).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["quat_from_rotmat", "quat_mul", "rotmat_from_quat"]
+__all__ = [
+    "ENU_TO_NWU",
+    "dcm_nwu_from_quat_enu",
+    "quat_enu_from_dcm_nwu",
+    "quat_from_rotmat",
+    "quat_mul",
+    "rotmat_from_quat",
+]
+
+#: NWU coordinates from ENU coordinates (``v_nwu = ENU_TO_NWU · v_enu``): north = y_enu,
+#: west = −x_enu, up = z_enu. imupipe's DCM is NWU; ROS (REP-103) and BROAD are ENU.
+ENU_TO_NWU = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
 def quat_mul(q1, q2) -> np.ndarray:
@@ -59,39 +72,48 @@ def quat_from_rotmat(r) -> np.ndarray:
     n = len(m)
     q = np.full((n, 4), np.nan)
     ok = np.isfinite(m.reshape(n, 9)).all(axis=1)
-    m = m[ok]
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    cand = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
-    k = np.argmax(cand, axis=1)
-    out = np.empty((len(m), 4))
-    # case 0: w largest
-    s = k == 0
-    if s.any():
-        t = np.sqrt(1.0 + tr[s]) * 2
-        out[s] = np.stack(
-            [
-                0.25 * t,
-                (m[s, 2, 1] - m[s, 1, 2]) / t,
-                (m[s, 0, 2] - m[s, 2, 0]) / t,
-                (m[s, 1, 0] - m[s, 0, 1]) / t,
-            ],
-            axis=1,
-        )
-    for axis in (1, 2, 3):
-        s = k == axis
-        if not s.any():
-            continue
-        i = axis - 1
-        j = (i + 1) % 3
-        kk = (i + 2) % 3
-        t = np.sqrt(1.0 + m[s, i, i] - m[s, j, j] - m[s, kk, kk]) * 2
-        v = np.empty((int(s.sum()), 4))
-        v[:, 0] = (m[s, kk, j] - m[s, j, kk]) / t
-        v[:, 1 + i] = 0.25 * t
-        v[:, 1 + j] = (m[s, j, i] + m[s, i, j]) / t
-        v[:, 1 + kk] = (m[s, kk, i] + m[s, i, kk]) / t
-        out[s] = v
-    out /= np.linalg.norm(out, axis=1, keepdims=True)
+    a = m[ok]
+    out = np.empty((len(a), 4))
+    r00, r11, r22 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
+    case = np.argmax(np.stack([r00 + r11 + r22, r00, r11, r22], axis=1), axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for c in range(4):
+            sel = case == c
+            if not sel.any():
+                continue
+            b = a[sel]
+            if c == 0:  # w largest
+                t = np.sqrt(1.0 + b[:, 0, 0] + b[:, 1, 1] + b[:, 2, 2]) * 2.0  # 4w
+                w, x = 0.25 * t, (b[:, 2, 1] - b[:, 1, 2]) / t
+                y, z = (b[:, 0, 2] - b[:, 2, 0]) / t, (b[:, 1, 0] - b[:, 0, 1]) / t
+            elif c == 1:  # x largest
+                t = np.sqrt(1.0 + b[:, 0, 0] - b[:, 1, 1] - b[:, 2, 2]) * 2.0  # 4x
+                w, x = (b[:, 2, 1] - b[:, 1, 2]) / t, 0.25 * t
+                y, z = (b[:, 0, 1] + b[:, 1, 0]) / t, (b[:, 0, 2] + b[:, 2, 0]) / t
+            elif c == 2:  # y largest
+                t = np.sqrt(1.0 - b[:, 0, 0] + b[:, 1, 1] - b[:, 2, 2]) * 2.0  # 4y
+                w, x = (b[:, 0, 2] - b[:, 2, 0]) / t, (b[:, 0, 1] + b[:, 1, 0]) / t
+                y, z = 0.25 * t, (b[:, 1, 2] + b[:, 2, 1]) / t
+            else:  # z largest
+                t = np.sqrt(1.0 - b[:, 0, 0] - b[:, 1, 1] + b[:, 2, 2]) * 2.0  # 4z
+                w, x = (b[:, 1, 0] - b[:, 0, 1]) / t, (b[:, 0, 2] + b[:, 2, 0]) / t
+                y, z = (b[:, 1, 2] + b[:, 2, 1]) / t, 0.25 * t
+            out[sel] = np.stack([w, x, y, z], axis=1)
+        out /= np.linalg.norm(out, axis=1, keepdims=True)
     out[out[:, 0] < 0] *= -1.0
     q[ok] = out
     return q.reshape(*shape, 4)
+
+
+def quat_enu_from_dcm_nwu(dcm) -> np.ndarray:
+    """imupipe DCMs ``(..., 3, 3)`` (``v_body = DCM · v_nwu``) → quaternions (scalar
+    first) of the body relative to ENU (``v_enu = q ⊗ v_body ⊗ q*``, as ROS and BROAD
+    have them): ``R(q) = ENU_TO_NWUᵀ · DCMᵀ``. Non-finite rows give NaN."""
+    d = np.asarray(dcm, dtype=np.float64)
+    return quat_from_rotmat(ENU_TO_NWU.T @ np.swapaxes(d, -1, -2))
+
+
+def dcm_nwu_from_quat_enu(q) -> np.ndarray:
+    """The inverse of :func:`quat_enu_from_dcm_nwu`: body-to-ENU quaternions (scalar
+    first, normalised here) → imupipe NWU DCMs, ``DCM = (ENU_TO_NWU · R(q))ᵀ``."""
+    return np.swapaxes(ENU_TO_NWU @ rotmat_from_quat(q), -1, -2)

@@ -32,7 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
-from imupipe.algorithm.quaternion import quat_from_rotmat, quat_mul, rotmat_from_quat
+from imupipe.algorithm.quaternion import (
+    dcm_nwu_from_quat_enu,
+    quat_enu_from_dcm_nwu,
+    quat_from_rotmat,
+    quat_mul,
+    rotmat_from_quat,
+)
 
 __all__ = [
     "Q_NWU_TO_ENU",
@@ -51,8 +57,6 @@ __all__ = [
 #: ``[cos 45°, 0, 0, sin 45°]``: +90° about up, ``q_enu = Q_NWU_TO_ENU ⊗ q_nwu``.
 Q_NWU_TO_ENU = np.array([math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)])
 
-# NWU coordinates from ENU coordinates: north = y_enu, west = −x_enu, up = z_enu.
-_ENU_TO_NWU = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
 # --------------------------------------------------------------------------- rotations
@@ -80,18 +84,16 @@ def dcm_to_quat_enu(dcm, *, project: bool = True) -> np.ndarray:
     relative to ENU ``(n, 4)`` (``v_enu = q ⊗ v_body ⊗ q*``). ``project``: project onto
     the nearest rotation matrix first (BROAD step 1). NaN rows give NaN."""
     d = np.asarray(dcm, dtype=np.float64)
-    body_to_nwu = np.swapaxes(d, -1, -2)
-    if project:
-        body_to_nwu = nearest_rotation(body_to_nwu)
-    return quat_mul(Q_NWU_TO_ENU, quat_from_rotmat(body_to_nwu))
+    if project:  # the nearest rotation of DCMᵀ, transposed back
+        d = np.swapaxes(nearest_rotation(np.swapaxes(d, -1, -2)), -1, -2)
+    return quat_enu_from_dcm_nwu(d)
 
 
 def quat_enu_to_dcm(quat) -> np.ndarray:
     """Quaternions of the body relative to ENU ``(n, 4)`` (BROAD truth, VQF output) →
     imupipe NWU DCMs ``(n, 3, 3)``: ``DCM = (M·R(q))ᵀ`` with ``M`` the ENU → NWU
     coordinate change (north = y, west = −x, up = z). NaN quaternions give NaN rows."""
-    body_to_enu = rotmat_from_quat(quat)
-    return np.swapaxes(_ENU_TO_NWU @ body_to_enu, -1, -2)
+    return dcm_nwu_from_quat_enu(quat)
 
 
 # --------------------------------------------------------------------------- metric

@@ -42,7 +42,6 @@ Conventions:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache, lru_cache
@@ -51,7 +50,10 @@ from typing import Any
 import numpy as np
 from rosbags.interfaces import Nodetype
 
+from imupipe.algorithm import quaternion
 from imupipe.formats import msgs
+from imupipe.pipeline import units
+from imupipe.pipeline.units import STANDARD_GRAVITY
 
 __all__ = [
     "ROS_UNITS",
@@ -74,7 +76,6 @@ __all__ = [
     "spec_for",
 ]
 
-STANDARD_GRAVITY = 9.80665  # m/s^2 per g (CGPM 1901)
 
 IMU = "sensor_msgs/msg/Imu"
 MAG = "sensor_msgs/msg/MagneticField"
@@ -85,17 +86,6 @@ ATT = "imupipe_msgs/msg/Attitude"
 DEFAULT_FRAME_ID = "imu_link"
 
 # --------------------------------------------------------------------------- units
-
-#: SI value of one unit, per field. ``lsb`` and ``au`` are not convertible.
-_UNIT_SCALE: dict[str, dict[str, float]] = {
-    "accel": {"m/s^2": 1.0, "g": STANDARD_GRAVITY},
-    "gyro": {"rad/s": 1.0, "deg/s": math.pi / 180.0},
-    "mag": {"T": 1.0, "gauss": 1e-4, "uT": 1e-6},
-    "temp": {"degC": 1.0},
-    "angles": {"deg": 1.0},
-    "angles2": {"deg": 1.0},
-    "dcm": {"1": 1.0},
-}
 
 #: The unit each field has inside the standard ROS messages.
 ROS_UNITS: dict[str, str] = {
@@ -113,118 +103,49 @@ RAW_FIELDS = ("accel", "gyro", "mag", "mag_ref", "temp")
 
 def convertible(field_name: str, unit: str) -> bool:
     """Whether ``field_name`` in ``unit`` can be converted to its ROS unit."""
-    return unit in _UNIT_SCALE.get(field_name, {})
+    ros = ROS_UNITS.get(field_name)
+    return ros is not None and (unit == ros or units.can_convert(unit, ros))
 
 
 def convert_units(values: Any, field_name: str, from_unit: str, to_unit: str) -> np.ndarray:
-    """Convert ``values`` of ``field_name`` between units (float64 result).
-
-    Conversions multiply by one constant (or divide, towards SI), so a round trip is
-    exact up to one rounding each way (~1e-16 relative).
-    """
-    arr = np.asarray(values, dtype=np.float64)
+    """Convert ``values`` of ``field_name`` between units (float64 result), with
+    :func:`imupipe.pipeline.units.convert` (exact up to one rounding each way)."""
     if from_unit == to_unit:
-        return arr
-    scales = _UNIT_SCALE.get(field_name, {})
-    if from_unit not in scales or to_unit not in scales:
+        return np.asarray(values, dtype=np.float64)
+    if not (convertible(field_name, from_unit) and convertible(field_name, to_unit)):
+        known = units.units_like(ROS_UNITS[field_name]) if field_name in ROS_UNITS else []
         raise ValueError(
             f"cannot convert field {field_name!r} from {from_unit!r} to {to_unit!r}"
-            f" (known units: {', '.join(scales) or 'none'})"
+            f" (known units: {', '.join(known) or 'none'})"
         )
-    f_from, f_to = scales[from_unit], scales[to_unit]
-    if f_to == 1.0:
-        return arr * f_from
-    if f_from == 1.0:
-        return arr / f_to
-    return arr * (f_from / f_to)
+    return units.convert(values, from_unit, to_unit)
 
 
 # --------------------------------------------------------------------- orientation
 
-# v_NWU = _P @ v_ENU
-_P = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """Rotation matrices (n,3,3) -> unit quaternions (n,4) x,y,z,w with w >= 0."""
-    n = r.shape[0]
-    q = np.empty((n, 4))
-    r00, r11, r22 = r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]
-    tr = r00 + r11 + r22
-    case = np.argmax(np.stack([tr, r00, r11, r22], axis=1), axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        for c in range(4):
-            m = case == c
-            if not m.any():
-                continue
-            a = r[m]
-            if c == 0:
-                s = np.sqrt(1.0 + a[:, 0, 0] + a[:, 1, 1] + a[:, 2, 2]) * 2.0  # 4w
-                q[m, 3] = 0.25 * s
-                q[m, 0] = (a[:, 2, 1] - a[:, 1, 2]) / s
-                q[m, 1] = (a[:, 0, 2] - a[:, 2, 0]) / s
-                q[m, 2] = (a[:, 1, 0] - a[:, 0, 1]) / s
-            elif c == 1:
-                s = np.sqrt(1.0 + a[:, 0, 0] - a[:, 1, 1] - a[:, 2, 2]) * 2.0  # 4x
-                q[m, 3] = (a[:, 2, 1] - a[:, 1, 2]) / s
-                q[m, 0] = 0.25 * s
-                q[m, 1] = (a[:, 0, 1] + a[:, 1, 0]) / s
-                q[m, 2] = (a[:, 0, 2] + a[:, 2, 0]) / s
-            elif c == 2:
-                s = np.sqrt(1.0 - a[:, 0, 0] + a[:, 1, 1] - a[:, 2, 2]) * 2.0  # 4y
-                q[m, 3] = (a[:, 0, 2] - a[:, 2, 0]) / s
-                q[m, 0] = (a[:, 0, 1] + a[:, 1, 0]) / s
-                q[m, 1] = 0.25 * s
-                q[m, 2] = (a[:, 1, 2] + a[:, 2, 1]) / s
-            else:
-                s = np.sqrt(1.0 - a[:, 0, 0] - a[:, 1, 1] + a[:, 2, 2]) * 2.0  # 4z
-                q[m, 3] = (a[:, 1, 0] - a[:, 0, 1]) / s
-                q[m, 0] = (a[:, 0, 2] + a[:, 2, 0]) / s
-                q[m, 1] = (a[:, 1, 2] + a[:, 2, 1]) / s
-                q[m, 2] = 0.25 * s
-        q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q[q[:, 3] < 0] *= -1.0
-    return q
-
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Quaternions (n,4) x,y,z,w (normalised here) -> rotation matrices (n,3,3)."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    r = np.empty((q.shape[0], 3, 3))
-    r[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    r[:, 0, 1] = 2 * (x * y - z * w)
-    r[:, 0, 2] = 2 * (x * z + y * w)
-    r[:, 1, 0] = 2 * (x * y + z * w)
-    r[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    r[:, 1, 2] = 2 * (y * z - x * w)
-    r[:, 2, 0] = 2 * (x * z - y * w)
-    r[:, 2, 1] = 2 * (y * z + x * w)
-    r[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return r
+# The maths is imupipe.algorithm.quaternion's; ROS orders a quaternion x, y, z, w.
+_XYZW = [1, 2, 3, 0]
+_WXYZ = [3, 0, 1, 2]
 
 
 def dcm_nwu_to_quat_enu(dcm: Any) -> np.ndarray:
-    """imupipe DCMs (n,3,3) (v_body = DCM v_NWU) -> ROS orientation quaternions (n,4).
-
-    The quaternion (x, y, z, w) rotates body vectors into the ENU world (REP-103):
-    R(q) = P^T DCM^T. Rows with a non-finite DCM give NaN.
-    """
+    """imupipe DCMs (n,3,3) (v_body = DCM v_NWU) -> ROS orientation quaternions (n,4)
+    x, y, z, w with w >= 0, rotating body vectors into the ENU world (REP-103). Rows with
+    a non-finite DCM give NaN."""
     d = np.asarray(dcm, dtype=np.float64).reshape(-1, 3, 3)
-    r = _P.T @ np.swapaxes(d, 1, 2)
-    ok = np.isfinite(r).all(axis=(1, 2))
-    q = np.full((d.shape[0], 4), np.nan)
-    if ok.any():
-        q[ok] = _matrix_to_quat(r[ok])
-    return q
+    return quaternion.quat_enu_from_dcm_nwu(d)[:, _XYZW]
 
 
 def quat_enu_to_dcm_nwu(quat: Any) -> np.ndarray:
     """ROS orientation quaternions (n,4) x,y,z,w (body -> ENU) -> imupipe DCMs (n,3,3)."""
     q = np.asarray(quat, dtype=np.float64).reshape(-1, 4)
-    r = _quat_to_matrix(q)
-    return np.swapaxes(r, 1, 2) @ _P.T
+    return quaternion.dcm_nwu_from_quat_enu(q[:, _WXYZ])
+
+
+def quat_to_matrix(quat: Any) -> np.ndarray:
+    """ROS quaternions (n,4) x,y,z,w (normalised here) -> rotation matrices (n,3,3)."""
+    q = np.asarray(quat, dtype=np.float64).reshape(-1, 4)
+    return quaternion.rotmat_from_quat(q[:, _WXYZ])
 
 
 # ------------------------------------------------------------------------ layouts

@@ -5,8 +5,9 @@ Convention (the same as the orientation of ``/imu/data``, see :mod:`ros_codec`):
 transform from the parent (world, ENU as REP-103 wants) to the child frame (the board,
 ``frame_id``) has zero translation and the rotation ``q`` that turns body vectors into
 the world: ``R(q) = P^T DCM^T`` with the imupipe DCM (``v_body = DCM v_NWU``). The
-quaternion maths lives in :func:`ros_codec.dcm_nwu_to_quat_enu` (the one home of the ROS
-orientation convention); this module only lays the numbers out as messages. The live
+quaternion maths lives in :mod:`imupipe.algorithm.quaternion` (reached through
+:func:`ros_codec.dcm_nwu_to_quat_enu`, the ROS orientation convention); this module only
+lays the numbers out as messages. The live
 ``foxglove.FrameTransform`` is built by the ``foxglove`` sink from :func:`quaternions`.
 
 A TFMessage with one transform and fixed frame names has a fixed size, so a batch is one

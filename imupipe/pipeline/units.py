@@ -8,8 +8,11 @@ turning counts into physics needs a calibration, which is the ``scale`` stage's 
 from __future__ import annotations
 
 import math
+from typing import Any
 
-STANDARD_GRAVITY = 9.80665  # m/s^2 per g
+import numpy as np
+
+STANDARD_GRAVITY = 9.80665  # m/s^2 per g (CGPM 1901)
 
 # unit -> (dimension, factor to the dimension's SI base unit)
 _UNITS: dict[str, tuple[str, float]] = {
@@ -36,6 +39,12 @@ OPAQUE_UNITS = frozenset({"lsb", "au", "1"})
 TIME_UNITS_NS = {"s": 1_000_000_000, "ms": 1_000_000, "us": 1_000, "ns": 1}
 
 
+def units_like(unit: str) -> list[str]:
+    """Every unit of ``unit``'s dimension (``[unit]`` for an opaque one)."""
+    dim = dimension(unit)
+    return [u for u, (d, _) in _UNITS.items() if d == dim] if dim else [unit]
+
+
 def known_units() -> list[str]:
     return sorted([*_UNITS, *OPAQUE_UNITS])
 
@@ -59,3 +68,23 @@ def factor(src: str, dst: str) -> float:
     if not can_convert(src, dst):
         raise ValueError(f"cannot convert {src!r} to {dst!r}")
     return _UNITS[src][1] / _UNITS[dst][1]
+
+
+def convert(values: Any, src: str, dst: str) -> np.ndarray:
+    """``values`` in ``src`` converted to ``dst`` (float64).
+
+    One multiplication or division, chosen so that a round trip through the SI unit is
+    exact up to one rounding each way (~1e-16 relative): towards SI multiply by the
+    source's factor, from SI divide by the target's, else multiply by their ratio.
+    """
+    arr = np.asarray(values, dtype=np.float64)
+    if src == dst:
+        return arr
+    if not can_convert(src, dst):
+        raise ValueError(f"cannot convert {src!r} to {dst!r}")
+    f_from, f_to = _UNITS[src][1], _UNITS[dst][1]
+    if f_to == 1.0:
+        return arr * f_from
+    if f_from == 1.0:
+        return arr / f_to
+    return arr * (f_from / f_to)

@@ -137,6 +137,11 @@ class LogSink(Sink):
             return {"frame_id": self.params.frame_id or ls.rc.DEFAULT_FRAME_ID}
         return dict(got)
 
+    def child_frame(self) -> str:
+        """The board's frame for /tf: the ``frame_id`` parameter, else the frame_id of the
+        input's IMU messages, else the default ``imu_link``."""
+        return self._extras("/imu/data").get("frame_id") or ls.rc.DEFAULT_FRAME_ID
+
     def close(self) -> None:
         if self._w is not None:
             w, self._w = self._w, None

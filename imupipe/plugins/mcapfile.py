@@ -212,7 +212,7 @@ class McapSink(LogSink):
         super().write(batch, input_id)
         if self.params.transforms:
             assert self.plan is not None
-            log, stamp, rows = tf.tf_for_batch(batch, self.plan.log_field, self.params.frame_id)
+            log, stamp, rows = tf.tf_for_batch(batch, self.plan.log_field, self.child_frame())
             self._w.write_batch(tf.TF_TOPIC, log, stamp, rows)
 
 

@@ -191,7 +191,7 @@ class RosbagSink(LogSink):
         super().write(batch, input_id)
         if self.params.transforms:
             assert self.plan is not None
-            log, _stamp, rows = tf.tf_for_batch(batch, self.plan.log_field, self.params.frame_id)
+            log, _stamp, rows = tf.tf_for_batch(batch, self.plan.log_field, self.child_frame())
             self._w.write_batch(tf.TF_TOPIC, log, rows)
 
 

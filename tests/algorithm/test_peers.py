@@ -86,13 +86,13 @@ def test_vqf_quaternion_frame_is_enu():
     body x points east (yaw +90°, clockwise from north)."""
     from imupipe.algorithm import peers
 
-    d = np.swapaxes(peers._ENU_TO_NWU @ peers.rotmat_from_quat(np.array([[1.0, 0, 0, 0]])), -1, -2)
+    d = peers.dcm_nwu_from_quat_enu(np.array([[1.0, 0, 0, 0]]))
     np.testing.assert_allclose(d[0], quat_enu_to_dcm(np.array([[1.0, 0, 0, 0]]))[0])
     np.testing.assert_allclose(formula1(d[0]), [0.0, 0.0, 90.0], atol=1e-12)
     rng = np.random.default_rng(3)
     q = rng.normal(size=(50, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    d = np.swapaxes(peers._ENU_TO_NWU @ peers.rotmat_from_quat(q), -1, -2)
+    d = peers.dcm_nwu_from_quat_enu(q)
     np.testing.assert_allclose(d, quat_enu_to_dcm(q), atol=1e-12)
 
 

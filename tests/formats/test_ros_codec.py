@@ -18,7 +18,7 @@ FRAME_IDS = ["", "a", "imu", "imu_link", "base_link_imu_01", "bäse"]
 def random_rotations(rng, n):
     q = rng.normal(size=(n, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return rc._quat_to_matrix(q)
+    return rc.quat_to_matrix(q)
 
 
 @pytest.fixture(scope="module")
@@ -308,7 +308,7 @@ def test_known_orientations():
     # upside down, body x North: roll 180 deg about body x, then the +90 yaw
     flipped = np.diag([1.0, -1.0, -1.0])
     q = rc.dcm_nwu_to_quat_enu(flipped[None])[0]
-    r = rc._quat_to_matrix(q[None])[0]
+    r = rc.quat_to_matrix(q[None])[0]
     np.testing.assert_allclose(r @ [0, 0, 1], [0, 0, -1], atol=1e-15)  # body z points down
     np.testing.assert_allclose(r @ [1, 0, 0], [0, 1, 0], atol=1e-15)  # body x points north
 
@@ -319,7 +319,7 @@ def test_quaternion_rotates_body_into_enu():
     q = rc.dcm_nwu_to_quat_enu(dcm)
     assert (q[:, 3] >= 0).all()
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1, atol=1e-15)
-    r = rc._quat_to_matrix(q)
+    r = rc.quat_to_matrix(q)
     v_nwu = rng.normal(size=(200, 3))
     v_body = np.einsum("nij,nj->ni", dcm, v_nwu)
     v_enu = np.stack([-v_nwu[:, 1], v_nwu[:, 0], v_nwu[:, 2]], axis=1)  # E=-W, N, U
