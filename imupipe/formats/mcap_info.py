@@ -144,8 +144,54 @@ def summarize_mcap(
     ``OSError`` if it cannot be read; damage is reported, never raised.
     """
     scan = scan_mcap(source)
-    # id(channel object) -> (channel, schema, log times); the scan hands out one
-    # Channel object per definition, so identity is a cheap key on the hot path.
+    groups = _topic_groups(scan, _log_times_per_channel(scan))
+    topics = []
+    for (topic, type_name, enc), (ids, arrs) in sorted(
+        groups.items(), key=lambda kv: (kv[0][0], kv[0][1] or "", kv[0][2])
+    ):
+        if arrs:
+            times = np.concatenate([np.frombuffer(a, dtype=np.uint64) for a in arrs])
+        else:
+            times = np.empty(0, dtype=np.uint64)
+        topics.append(_topic_stats(topic, type_name, enc, sorted(ids), times, gap_factor, max_gaps))
+    del groups
+
+    firsts = [t["first_ns"] for t in topics if t["first_ns"] is not None]
+    lasts = [t["last_ns"] for t in topics if t["last_ns"] is not None]
+    start = min(firsts) if firsts else None
+    end = max(lasts) if lasts else None
+    path = scan.path if scan.path is not None else getattr(source, "name", None)
+    header = scan.header or {}
+    return {
+        "path": os.fspath(path) if isinstance(path, (str, os.PathLike)) else None,
+        "format": "mcap",
+        "messages": scan.message_count,
+        "topics": topics,
+        "chunks": scan.chunk_count,
+        "compression": sorted({c or "none" for c in scan.compressions}),
+        "summary": scan.has_summary,
+        "indexed": scan.chunk_index_count > 0,
+        "truncated": scan.truncated,
+        "truncated_at": scan.truncated_at,
+        "attachments": scan.attachment_count,
+        "metadata": scan.metadata_count,
+        "imu_topics": sorted({t["topic"] for t in topics if is_imu_type(t["type"])}),
+        "start_ns": start,
+        "end_ns": end,
+        "duration_s": None if start is None else (end - start) / 1e9,
+        "size_bytes": scan.file_size if scan.file_size is not None else scan.bytes_read,
+        "profile": header.get("profile"),
+        "library": header.get("library"),
+        "statistics": scan.statistics is not None,
+        "gap_factor": gap_factor,
+        "warnings": [*scan.warnings, *_statistics_warnings(scan)],
+    }
+
+
+def _log_times_per_channel(scan: Any) -> dict[int, tuple[Channel, Schema | None, array]]:
+    """id(channel object) -> (channel, schema, log times), in one pass over the messages;
+    the scan hands out one Channel object per definition, so identity is a cheap key on
+    the hot path."""
     per_channel: dict[int, tuple[Channel, Schema | None, array]] = {}
     last_ch: Channel | None = None
     append = None
@@ -158,82 +204,50 @@ def summarize_mcap(
             append = entry[2].append
             last_ch = ch
         append(m[3])  # type: ignore[misc]
+    return per_channel
 
-    # group by what a user sees: topic, type, encoding (channels defined but empty too)
+
+def _topic_groups(
+    scan: Any, per_channel: dict[int, tuple[Channel, Schema | None, array]]
+) -> dict[tuple[str, str | None, str], tuple[list[int], list[array]]]:
+    """Channels grouped by what a user sees: topic, type, encoding (channels defined but
+    empty too) -> (channel ids, arrays of log times)."""
     groups: dict[tuple[str, str | None, str], tuple[list[int], list[array]]] = {}
-    seen_ids: set[int] = set()
-    for ch, sch, times in per_channel.values():
+
+    def add(ch: Channel, sch: Schema | None) -> list[array]:
         key = (ch.topic, sch.name if sch else None, ch.message_encoding)
         ids, arrs = groups.setdefault(key, ([], []))
         if ch.id not in ids:
             ids.append(ch.id)
-        arrs.append(times)
+        return arrs
+
+    seen_ids: set[int] = set()
+    for ch, sch, times in per_channel.values():
+        add(ch, sch).append(times)
         seen_ids.add(ch.id)
     for ch in scan.channels.values():
-        if ch.id in seen_ids:
-            continue
-        sch = scan.schemas.get(ch.schema_id) if ch.schema_id else None
-        key = (ch.topic, sch.name if sch else None, ch.message_encoding)
-        ids, _ = groups.setdefault(key, ([], []))
-        if ch.id not in ids:
-            ids.append(ch.id)
+        if ch.id not in seen_ids:
+            add(ch, scan.schemas.get(ch.schema_id) if ch.schema_id else None)
+    return groups
 
-    topics = []
-    for (topic, type_name, enc), (ids, arrs) in sorted(
-        groups.items(), key=lambda kv: (kv[0][0], kv[0][1] or "", kv[0][2])
-    ):
-        if arrs:
-            times = np.concatenate([np.frombuffer(a, dtype=np.uint64) for a in arrs])
-        else:
-            times = np.empty(0, dtype=np.uint64)
-        topics.append(_topic_stats(topic, type_name, enc, sorted(ids), times, gap_factor, max_gaps))
-    del per_channel, groups
 
-    warnings = list(scan.warnings)
+def _statistics_warnings(scan: Any) -> list[str]:
+    """Where a complete file's Statistics record disagrees with what the scan counted."""
     stats = scan.statistics
-    if stats is not None and not scan.truncated:
-        if stats["message_count"] != scan.message_count:
-            warnings.append(
-                f"the Statistics record says {stats['message_count']} messages but the "
-                f"file holds {scan.message_count}"
-            )
-        if scan.chunk_count and stats["chunk_count"] not in (0, scan.chunk_count):
-            warnings.append(
-                f"the Statistics record says {stats['chunk_count']} chunks but the "
-                f"file holds {scan.chunk_count}"
-            )
-
-    firsts = [t["first_ns"] for t in topics if t["first_ns"] is not None]
-    lasts = [t["last_ns"] for t in topics if t["last_ns"] is not None]
-    start = min(firsts) if firsts else None
-    end = max(lasts) if lasts else None
-    compression = sorted({c or "none" for c in scan.compressions})
-    imu_topics = sorted({t["topic"] for t in topics if is_imu_type(t["type"])})
-    path = scan.path if scan.path is not None else getattr(source, "name", None)
-    return {
-        "path": os.fspath(path) if isinstance(path, (str, os.PathLike)) else None,
-        "format": "mcap",
-        "messages": scan.message_count,
-        "topics": topics,
-        "chunks": scan.chunk_count,
-        "compression": compression,
-        "summary": scan.has_summary,
-        "indexed": scan.chunk_index_count > 0,
-        "truncated": scan.truncated,
-        "truncated_at": scan.truncated_at,
-        "attachments": scan.attachment_count,
-        "metadata": scan.metadata_count,
-        "imu_topics": imu_topics,
-        "start_ns": start,
-        "end_ns": end,
-        "duration_s": None if start is None else (end - start) / 1e9,
-        "size_bytes": scan.file_size if scan.file_size is not None else scan.bytes_read,
-        "profile": scan.header["profile"] if scan.header else None,
-        "library": scan.header["library"] if scan.header else None,
-        "statistics": stats is not None,
-        "gap_factor": gap_factor,
-        "warnings": warnings,
-    }
+    if stats is None or scan.truncated:
+        return []
+    out = []
+    if stats["message_count"] != scan.message_count:
+        out.append(
+            f"the Statistics record says {stats['message_count']} messages but the "
+            f"file holds {scan.message_count}"
+        )
+    if scan.chunk_count and stats["chunk_count"] not in (0, scan.chunk_count):
+        out.append(
+            f"the Statistics record says {stats['chunk_count']} chunks but the "
+            f"file holds {scan.chunk_count}"
+        )
+    return out
 
 
 # --------------------------------------------------------------------------- text

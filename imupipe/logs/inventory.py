@@ -67,13 +67,42 @@ def mcap_inventory(path: Path) -> ls.LogInventory:
     """Topics, types and counts of an MCAP file: the summary if there is one, plus a
     bounded scan from the start (channels, and a peek at the first messages of IMU
     topics that imupipe did not write)."""
-    inv = ls.LogInventory(str(path), "mcap", {})
-    summary = mcap_summary(path)
-    recorded_schema: list | None = None
-    by_channel: dict[int, ls.LogTopic] = {}
+    return _McapInventory(path).build()
 
-    def add(cid: int, topic: str, encoding: str, metadata, schema) -> ls.LogTopic:
-        nonlocal recorded_schema
+
+class _McapInventory:
+    """The steps of :func:`mcap_inventory`, sharing what they found so far."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.inv = ls.LogInventory(str(path), "mcap", {})
+        self.recorded_schema: list | None = None
+        self.by_channel: dict[int, ls.LogTopic] = {}
+        self.counts_known = False
+
+    def build(self) -> ls.LogInventory:
+        summary = mcap_summary(self.path)
+        complete = summary is not None and bool(summary.channels)
+        if complete:
+            self._from_summary(summary)
+        inv = self.inv
+        need_peek = {t.topic for t in inv.topics.values() if t.is_imu and t.recorded is None}
+        if complete and not need_peek:
+            if not self.counts_known:
+                for t in inv.topics.values():
+                    t.count = None
+        else:
+            counted, done = self._scan(complete, need_peek)
+            if not self.counts_known:
+                for topic, t in inv.topics.items():
+                    t.count = counted.get(topic, 0) if done and not complete else None
+            inv.complete = complete or done
+        inv.recorded_schema = self.recorded_schema
+        return inv
+
+    def add(self, cid: int, topic: str, encoding: str, metadata, schema) -> ls.LogTopic:
+        """Record channel ``cid``; a topic keeps its first decodable IMU channel."""
+        inv = self.inv
         t = _channel_topic(topic, encoding, metadata, schema)
         have = inv.topics.get(topic)
         if have is None or (not have.is_imu and t.decodable):
@@ -83,69 +112,62 @@ def mcap_inventory(path: Path) -> ls.LogInventory:
                 f"topic {topic!r} has channels of types {have.msgtype} and {t.msgtype}; "
                 f"reading the {have.msgtype} ones"
             )
-        if recorded_schema is None:
-            recorded_schema = ls.parse_schema_meta(metadata.get(ls.META_SCHEMA))
-        by_channel[cid] = inv.topics[topic]
+        if self.recorded_schema is None:
+            self.recorded_schema = ls.parse_schema_meta(metadata.get(ls.META_SCHEMA))
+        self.by_channel[cid] = inv.topics[topic]
         return inv.topics[topic]
 
-    counts_known = False
-    if summary is not None and summary.channels:
+    def _from_summary(self, summary: Any) -> None:
         for cid, ch in summary.channels.items():
-            add(cid, ch.topic, ch.message_encoding, ch.metadata, summary.schemas.get(ch.schema_id))
+            self.add(
+                cid, ch.topic, ch.message_encoding, ch.metadata, summary.schemas.get(ch.schema_id)
+            )
         if summary.statistics is not None:
-            counts_known = True
+            self.counts_known = True
             for cid, k in summary.statistics.channel_message_counts.items():
-                if cid in by_channel:
-                    t = by_channel[cid]
+                if cid in self.by_channel:
+                    t = self.by_channel[cid]
                     t.count = (t.count or 0) + k
-    need_peek = {t.topic for t in inv.topics.values() if t.is_imu and t.recorded is None}
-    complete = summary is not None and bool(summary.channels)
-    if complete and not need_peek:
-        if not counts_known:
-            for t in inv.topics.values():
-                t.count = None
-        inv.recorded_schema = recorded_schema
-        return inv
 
-    # bounded scan from the start
-    try:
-        scan = McapScan(path, topics=None if not complete else need_peek)
-    except McapError as exc:
-        raise ParamError("path", str(exc)) from None
-    counted: dict[str, int] = {}
-    seen: dict[int, ls.LogTopic | None] = {}
-    n = 0
-    try:
-        for m in scan:
-            ch: Channel = m[0]
-            counted[ch.topic] = counted.get(ch.topic, 0) + 1
-            key = id(ch)
-            if key not in seen:
-                if ch.id not in by_channel:
-                    add(ch.id, ch.topic, ch.message_encoding, ch.metadata, m[1])
-                t = inv.topics[ch.topic]
-                same = m[1] is not None and ls.norm_type(m[1].name) == t.msgtype
-                seen[key] = t if same and t.recorded is None and t.is_imu else None
-            t = seen[key]
-            if t is not None and len(t.sample) < ls.PEEK_MESSAGES:
-                t.sample.append(m[5])
-            n += 1
-            if n >= ls.SCAN_LIMIT:
-                break
-            if complete and all(len(inv.topics[x].sample) >= ls.PEEK_MESSAGES for x in need_peek):
-                break
-        for cid, ch in scan.channels.items():  # channels without messages (so far)
-            if cid not in by_channel:
-                add(cid, ch.topic, ch.message_encoding, ch.metadata, scan.schemas.get(ch.schema_id))
-        done = scan.done
-    finally:
-        scan.close()
-    if not counts_known:
-        for topic, t in inv.topics.items():
-            t.count = counted.get(topic, 0) if done and not complete else None
-    inv.complete = complete or done
-    inv.recorded_schema = recorded_schema
-    return inv
+    def _scan(self, complete: bool, need_peek: set[str]) -> tuple[dict[str, int], bool]:
+        """A bounded scan from the start: message counts per topic, and whether the scan
+        reached the end of the file; IMU topics get their first messages peeked."""
+        try:
+            scan = McapScan(self.path, topics=None if not complete else need_peek)
+        except McapError as exc:
+            raise ParamError("path", str(exc)) from None
+        counted: dict[str, int] = {}
+        seen: dict[int, ls.LogTopic | None] = {}
+        try:
+            for n, m in enumerate(scan, start=1):
+                ch: Channel = m[0]
+                counted[ch.topic] = counted.get(ch.topic, 0) + 1
+                t = seen[id(ch)] if id(ch) in seen else self._peek_target(ch, m[1], seen)
+                if t is not None and len(t.sample) < ls.PEEK_MESSAGES:
+                    t.sample.append(m[5])
+                if n >= ls.SCAN_LIMIT or (complete and self._peeked_enough(need_peek)):
+                    break
+            for cid, ch in scan.channels.items():  # channels without messages (so far)
+                if cid not in self.by_channel:
+                    schema = scan.schemas.get(ch.schema_id)
+                    self.add(cid, ch.topic, ch.message_encoding, ch.metadata, schema)
+            return counted, scan.done
+        finally:
+            scan.close()
+
+    def _peek_target(
+        self, ch: Channel, schema: Any, seen: dict[int, ls.LogTopic | None]
+    ) -> ls.LogTopic | None:
+        """The topic whose first messages of channel ``ch`` are worth a peek, or None."""
+        if ch.id not in self.by_channel:
+            self.add(ch.id, ch.topic, ch.message_encoding, ch.metadata, schema)
+        t = self.inv.topics[ch.topic]
+        same = schema is not None and ls.norm_type(schema.name) == t.msgtype
+        seen[id(ch)] = t if same and t.recorded is None and t.is_imu else None
+        return seen[id(ch)]
+
+    def _peeked_enough(self, need_peek: set[str]) -> bool:
+        return all(len(self.inv.topics[x].sample) >= ls.PEEK_MESSAGES for x in need_peek)
 
 
 _STORAGE_SUFFIXES = (".db3", ".mcap")

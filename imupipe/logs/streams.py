@@ -486,56 +486,26 @@ def sink_extras(schema: Schema, params: LogSinkParams) -> dict[str, dict[str, An
 
 
 def plan_read(inv: LogInventory, p: LogSourceParams) -> ReadPlan:
-    """Decide the topics to read and the stream schema (build time)."""
+    """Decide the topics to read and the stream schema (build time): which topic plays
+    which role, which topic provides each field and in which unit, and the field order."""
     inv.require_imu()
-    for name, unit in p.units.items():
-        if name not in DEFAULT_UNITS:
-            raise ParamError(
-                "units", f"units: {name!r} is not a field with physical units in a log"
-            )
-        if unit != DEFAULT_UNITS[name] and not rc.convertible(name, unit):
-            allowed = ", ".join(u for u in CANONICAL_FIELDS[name][1] if rc.convertible(name, u))
-            raise ParamError("units", f"units: {name} cannot be in {unit!r} (use {allowed})")
+    _check_units(p)
     chosen = _choose_topics(inv, p)
     if not chosen:
         raise NoImuData(
             f"{inv.path}: none of its IMU topics ({', '.join(t.topic for t in inv.imu_topics())}) "
             "is selected by the *_topic parameters"
         )
-    offered = {role: _offered(t) for role, t in chosen.items()}
     recorded_units = dict(inv.recorded_schema or [])
-
-    # who provides each field
-    provider: dict[str, str] = {}
-    for fname, roles in _PROVIDERS.items():
-        for role in roles:
-            if role in chosen and fname in offered[role]:
-                provider[fname] = role
-                break
+    provider = _providers(chosen)
     reads: dict[str, dict[str, FieldRead]] = {role: {} for role in chosen}
     for fname, role in provider.items():
-        t = chosen[role]
-        assert t.msgtype is not None
-        src_unit = rc.spec_for(t.topic, t.msgtype).fields[fname]
-        if src_unit == "lsb":
-            out = canonical_field(fname, "lsb")
-        elif fname == "t_device_ms":
-            out = Field("t_device_ms", (), recorded_units.get("t_device_ms", "ms"), INT)
-        else:
-            unit = p.units.get(fname)
-            if unit is None:
-                rec = recorded_units.get(fname)
-                unit = rec if rec is not None and rc.convertible(fname, rec) else None
-            if unit is None:
-                unit = DEFAULT_UNITS[fname]
-            out = canonical_field(fname, unit).with_unit(unit, FLOAT)
-        reads[role][fname] = FieldRead(out, src_unit)
+        reads[role][fname] = _field_read(fname, chosen[role], p, recorded_units)
     for fname in p.units:
         if fname in provider and reads[provider[fname]][fname].src_unit == "lsb":
             raise ParamError(
                 "units", f"units: {fname} is read in lsb from {chosen[provider[fname]].topic}"
             )
-
     used = [role for role in chosen if reads[role]]
     if not used:
         raise NoImuData(f"{inv.path}: the selected topics carry no IMU fields")
@@ -551,21 +521,67 @@ def plan_read(inv: LogInventory, p: LogSourceParams) -> ReadPlan:
         )
         for role in order
     ]
+    log_time = p.log_time if p.log_time is not None else "t_host_ns" in recorded_units
+    schema = _stream_schema(inv, topics, recorded_units, bool(log_time))
+    return ReadPlan(topics, schema, bool(log_time))
 
-    log_time = p.log_time
-    if log_time is None:
-        log_time = "t_host_ns" in recorded_units
+
+def _check_units(p: LogSourceParams) -> None:
+    """``units:`` names fields with physical units, each in a unit it converts to."""
+    for name, unit in p.units.items():
+        if name not in DEFAULT_UNITS:
+            raise ParamError(
+                "units", f"units: {name!r} is not a field with physical units in a log"
+            )
+        if unit != DEFAULT_UNITS[name] and not rc.convertible(name, unit):
+            allowed = ", ".join(u for u in CANONICAL_FIELDS[name][1] if rc.convertible(name, u))
+            raise ParamError("units", f"units: {name} cannot be in {unit!r} (use {allowed})")
+
+
+def _providers(chosen: dict[str, LogTopic]) -> dict[str, str]:
+    """field -> the role whose topic provides it (the first role of ``_PROVIDERS``)."""
+    offered = {role: _offered(t) for role, t in chosen.items()}
+    provider: dict[str, str] = {}
+    for fname, roles in _PROVIDERS.items():
+        role = next((r for r in roles if r in chosen and fname in offered[r]), None)
+        if role is not None:
+            provider[fname] = role
+    return provider
+
+
+def _field_read(
+    fname: str, t: LogTopic, p: LogSourceParams, recorded_units: dict[str, str]
+) -> FieldRead:
+    """How field ``fname`` is read from topic ``t``: the unit in the message and the unit
+    of the stream (``units:``, else the one imupipe recorded, else the default)."""
+    assert t.msgtype is not None
+    src_unit = rc.spec_for(t.topic, t.msgtype).fields[fname]
+    if src_unit == "lsb":
+        return FieldRead(canonical_field(fname, "lsb"), src_unit)
+    if fname == "t_device_ms":
+        unit = recorded_units.get("t_device_ms", "ms")
+        return FieldRead(Field("t_device_ms", (), unit, INT), src_unit)
+    unit = p.units.get(fname)
+    if unit is None:
+        rec = recorded_units.get(fname)
+        unit = rec if rec is not None and rc.convertible(fname, rec) else DEFAULT_UNITS[fname]
+    return FieldRead(canonical_field(fname, unit).with_unit(unit, FLOAT), src_unit)
+
+
+def _stream_schema(
+    inv: LogInventory, topics: list[TopicRead], recorded_units: dict[str, str], log_time: bool
+) -> Schema:
+    """The stream's fields, in the order imupipe recorded (else the canonical order)."""
     fields = {fr.out.name: fr.out for t in topics for fr in t.fields.values()}
     if log_time:
         fields["t_host_ns"] = Field("t_host_ns", (), recorded_units.get("t_host_ns", "ns"), INT)
     rank = {n: i for i, (n, _) in enumerate(inv.recorded_schema or [])}
     canon = {n: len(rank) + i for i, n in enumerate(CANONICAL_ORDER)}
     names = sorted(fields, key=lambda n: (rank.get(n, canon.get(n, 10**6)), n))
-    schema = Schema(
+    return Schema(
         tuple(fields[n] for n in names),
         {"source": inv.path, "topics": [t.topic for t in topics]},
     )
-    return ReadPlan(topics, schema, bool(log_time))
 
 
 def stamp_problem(t: np.ndarray) -> str | None:
