@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from imupipe import outputs
+from imupipe.errors import SchemaMismatch
 from imupipe.logs import streams as ls
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.plugin import Sink, Source
@@ -93,6 +94,10 @@ class LogSink(Sink):
                 known = ", ".join(n for ns in ls.rc.COVARIANCES.values() for n in ns)
                 raise ParamError("covariances", f"covariances: {name!r} is not one of {known}")
         self.extras = ls.sink_extras(schema, self.params)
+        if getattr(self.params, "transforms", False) and "dcm" not in self.plan.schema:
+            raise SchemaMismatch(  # transforms: true (docs/viewing.md)
+                "transforms: true needs a dcm field in its input", field="dcm", param="transforms"
+            )
 
     @abstractmethod
     def open_writer(self, plan: ls.WritePlan) -> Any:

@@ -14,7 +14,6 @@ from typing import Any, Literal
 from pydantic import Field as ParamField
 
 from imupipe._jit import auto_backend
-from imupipe.errors import SchemaMismatch
 from imupipe.formats import transforms as tf
 from imupipe.formats.mcap_read import Channel, McapScan, MessageBlock
 from imupipe.formats.mcap_write import McapLogWriter
@@ -200,14 +199,6 @@ class McapSink(LogSink):
         return w
 
     # transforms: true (docs/viewing.md)
-    def accept(self, schemas) -> None:
-        super().accept(schemas)
-        assert self.plan is not None
-        if self.params.transforms and "dcm" not in self.plan.schema:
-            raise SchemaMismatch(
-                "transforms: true needs a dcm field in its input", field="dcm", param="transforms"
-            )
-
     def write(self, batch: Batch, input_id: str) -> None:
         super().write(batch, input_id)
         if self.params.transforms:
