@@ -195,7 +195,8 @@ def convert(
         str | None,
         typer.Option(
             help="foreign CSV input: a column map YAML (time:, columns:) or a named layout "
-            "(mavlogdump-imu, ulog2csv-sensor_combined)"
+            "(mavlogdump-imu, ulog2csv-sensor_combined, phyphox-*, sensorlogger-*: "
+            "docs/formats.md)"
         ),
     ] = None,
     strict: Annotated[

@@ -262,7 +262,8 @@ def info(
         str | None,
         typer.Option(
             help="foreign CSV: a column map YAML (time:, columns:) or a named layout "
-            "(mavlogdump-imu, ulog2csv-sensor_combined)"
+            "(mavlogdump-imu, ulog2csv-sensor_combined, phyphox-*, sensorlogger-*: "
+            "docs/formats.md)"
         ),
     ] = None,
 ) -> None:

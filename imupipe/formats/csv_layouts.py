@@ -17,6 +17,18 @@ that writes them (the column names are taken from that tool's source):
 - ``ulog2csv-sensor_combined``: ``ulog2csv log.ulg`` -> ``*_sensor_combined_0.csv``
   (pyulog, ``pyulog/ulog2csv.py``: ``timestamp`` in microseconds, ``gyro_rad[i]``,
   ``accelerometer_m_s2[i]``).
+- ``phyphox-accelerometer``, ``phyphox-gyroscope``, ``phyphox-magnetometer``: phyphox's
+  CSV export, one file per sensor: ``"Time (s)"`` in seconds from the start, then
+  ``"Acceleration x (m/s^2)"`` (the "Acceleration with g" sensor), ``"Gyroscope x
+  (rad/s)"`` or ``"Magnetic field x (µT)"``.
+- ``sensorlogger-totalacceleration``, ``sensorlogger-gyroscope``,
+  ``sensorlogger-magnetometer``: Sensor Logger's zip export (Android and iOS), one file
+  per sensor: ``time`` in ns since the epoch, ``seconds_elapsed``, ``z``, ``y``, ``x``;
+  m/s², rad/s, µT (its UNITS.md). Its ``Accelerometer.csv`` has gravity removed, so it
+  is not a specific force and has no layout here; Android's ``TotalAcceleration.csv`` is.
+
+A phone writes each sensor to its own file at its own rate: read each with its layout
+and align them with the ``join`` stage (``examples/phone_to_mcap.yaml``).
 """
 
 from __future__ import annotations
@@ -40,6 +52,30 @@ LAYOUTS: dict[str, dict[str, Any]] = {
             "accel": {"columns": _xyz("Acc{}"), "unit": "m/s^2"},
             "gyro": {"columns": _xyz("Gyr{}"), "unit": "rad/s"},
         },
+    },
+    **{
+        f"phyphox-{sensor}": {
+            "time": {"column": "Time (s)", "unit": "s"},
+            "columns": {
+                field: {"columns": [f"{label} {a} ({unit_text})" for a in "xyz"], "unit": unit}
+            },
+        }
+        for sensor, field, label, unit_text, unit in (
+            ("accelerometer", "accel", "Acceleration", "m/s^2", "m/s^2"),
+            ("gyroscope", "gyro", "Gyroscope", "rad/s", "rad/s"),
+            ("magnetometer", "mag", "Magnetic field", "\u00b5T", "uT"),
+        )
+    },
+    **{
+        f"sensorlogger-{sensor}": {
+            "time": {"column": "time", "unit": "ns"},
+            "columns": {field: {"columns": ["x", "y", "z"], "unit": unit}},
+        }
+        for sensor, field, unit in (
+            ("totalacceleration", "accel", "m/s^2"),
+            ("gyroscope", "gyro", "rad/s"),
+            ("magnetometer", "mag", "uT"),
+        )
     },
     "ulog2csv-sensor_combined": {
         "time": {"column": "timestamp", "unit": "us"},

@@ -108,3 +108,45 @@ def test_columns_errors_are_one_line(tmp_path):
     bad.write_text("columns: {}\n")
     r = imupipe("info", src, "--columns", bad)
     assert r.exit_code != 0 and "'time:' and 'columns:'" in r.stderr
+
+
+@pytest.mark.parametrize(
+    ("layout", "header", "rows", "field", "t_ns"),
+    [
+        (
+            "phyphox-magnetometer",
+            '"Time (s)","Magnetic field x (µT)","Magnetic field y (µT)","Magnetic field z (µT)"',
+            ["0.0,21.5,-3.25,40.0", "0.0100002,21.75,-3.0,40.25"],
+            "mag",
+            [0, 10_000_200],
+        ),
+        (
+            "phyphox-gyroscope",
+            '"Time (s)","Gyroscope x (rad/s)","Gyroscope y (rad/s)","Gyroscope z (rad/s)"',
+            ["1.5,0.01,0.02,0.03", "1.505,0.0,0.0,0.0"],
+            "gyro",
+            [1_500_000_000, 1_505_000_000],
+        ),
+        (
+            "sensorlogger-totalacceleration",
+            "time,seconds_elapsed,z,y,x",
+            ["1698501144401773000,0.2167,9.81,0.1,0.2", "1698501144411773000,0.2267,9.8,0.1,0.2"],
+            "accel",
+            [1698501144401773000, 1698501144411773000],
+        ),
+    ],
+)
+def test_phone_app_layouts(tmp_path, layout, header, rows, field, t_ns):
+    src = tmp_path / "sensor.csv"
+    src.write_text("\n".join([header, *rows]) + "\n", encoding="utf-8")
+    out = tmp_path / "out.csv"
+    r = imupipe("convert", src, out, "--columns", layout)
+    assert r.exit_code == 0, r.stderr
+    assert csv_t_ns(out) == t_ns
+    head = next(ln for ln in out.read_text().splitlines() if ln.startswith("t_ns"))
+    assert f"{field}_x" in head
+    if layout.startswith("sensorlogger"):  # columns are z, y, x in the file: x is x
+        first = next(ln for ln in out.read_text().splitlines()[1:] if ln and ln[0].isdigit())
+        cols = head.split(",")
+        values = dict(zip(cols, first.split(","), strict=True))
+        assert float(values[next(c for c in cols if c.startswith("accel_x"))]) == 0.2
