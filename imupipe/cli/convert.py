@@ -219,11 +219,11 @@ def convert(
     ] = None,
     topics: Annotated[
         str | None,
-        typer.Option(help="bag/ros2/mcap -> bag/ros2/mcap: topics to copy, comma-separated globs"),
+        typer.Option(help="bag/ros2/mcap -> bag/ros2/mcap: the topics to copy (globs, by commas)"),
     ] = None,
     exclude_topics: Annotated[
         str | None,
-        typer.Option(help="topics not to copy, comma-separated globs (e.g. '/camera/*')"),
+        typer.Option(help="the topics not to copy (globs, by commas, e.g. '/camera/*,/tf')"),
     ] = None,
     ros2_distro: Annotated[
         str | None,
