@@ -67,8 +67,8 @@ def warn_leftovers(path: Path, logger: logging.Logger | None = None) -> list[Pat
     if found:
         names = ", ".join(str(p) for p in found)
         (logger or log).warning(
-            "%s: an earlier run left %s (it did not finish); kept it, untouched: "
-            "recover or delete it yourself",
+            "%s: an earlier run left %s (it crashed, or is still running); kept it, "
+            "untouched: recover or delete it yourself",
             path,
             names,
         )

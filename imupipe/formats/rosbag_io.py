@@ -130,6 +130,11 @@ def _time_ns(value: bytes) -> int:
     return sec * 1_000_000_000 + nsec
 
 
+#: a ROS 1 bag record (or a chunk's uncompressed size) claiming more is damage (rosbag
+#: writes 768 KiB chunks; the cap keeps a hostile file within bounded memory)
+MAX_BAG_RECORD = 64 << 20
+
+
 class Ros1BagReader:
     """Streaming reader for ROS 1 bags (format 2.0), in log-time order.
 
@@ -185,11 +190,16 @@ class Ros1BagReader:
         if len(head) < 4:
             return None
         (hlen,) = _U32.unpack(head)
+        left = (self.file_size or os.fstat(f.fileno()).st_size) - pos - 4
+        if hlen + 4 > min(left, MAX_BAG_RECORD):  # a damaged length: never allocate it
+            return None
         hdr = f.read(hlen + 4)
         if len(hdr) < hlen + 4:
             return None
         (dlen,) = _U32.unpack_from(hdr, hlen)
-        data = f.read(dlen)
+        if dlen > MAX_BAG_RECORD:
+            return None
+        data = f.read(min(dlen, max(left - hlen - 4, 0)))
         fields = _header_fields(hdr, 0, hlen)
         if len(data) < dlen:
             if (
@@ -309,12 +319,15 @@ class Ros1BagReader:
 
     def _parse_chunk(self, fields: dict[str, bytes], data: bytes):
         comp = fields["compression"].decode()
+        size = _U32.unpack(fields["size"])[0] if "size" in fields else MAX_BAG_RECORD
+        if size > MAX_BAG_RECORD:
+            raise ValueError(f"a chunk claims {size:,} bytes (the limit is {MAX_BAG_RECORD:,})")
         if comp == "none":
             buf = data
-        elif comp == "lz4":
-            buf = lz4_frame.decompress(data)
+        elif comp == "lz4":  # bounded by the size the chunk claims: no decompression bomb
+            buf = lz4_frame.LZ4FrameDecompressor().decompress(data, max_length=size)
         elif comp == "bz2":
-            buf = bz2.decompress(data)
+            buf = bz2.BZ2Decompressor().decompress(data, max_length=size)
         else:
             raise ValueError(f"unsupported chunk compression {comp!r}")
         ts: list[int] = []

@@ -87,10 +87,8 @@ def _check_flow_depth(text: str) -> None:
     prev = " "
     for ch in text:
         col += 1
-        if ch == "\n":
+        if ch == "\n":  # (a quoted scalar may span lines: the quote stays open)
             line, col, comment = line + 1, 0, False
-            if quote == "'" or quote == '"':
-                pass  # quoted scalars may span lines
         elif comment:
             pass
         elif quote:

@@ -59,7 +59,7 @@ class Console(Sink):
 
     def open(self) -> None:
         if self.params.path:
-            self._file = AtomicFile(Path(self.params.path))
+            self._file = AtomicFile(Path(self.params.path), log=self.ctx.log)
 
     def _emit(self, text: str) -> None:
         data = text.encode("ascii", "replace")
@@ -98,6 +98,20 @@ class Console(Sink):
         if self._file is not None:
             f, self._file = self._file, None
             f.commit()
+
+    def fail(self) -> None:
+        """A failed run: the earlier file stays; what was printed is kept beside it."""
+        if self._file is not None:
+            f, self._file = self._file, None
+            if self.printed:
+                f.keep(f"{self.printed:,} blocks")
+            else:
+                f.discard()
+
+    def abort(self) -> None:
+        if self._file is not None:
+            f, self._file = self._file, None
+            f.discard()
 
     def stats(self) -> dict:
         return {"blocks": self.blocks, "printed": self.printed}

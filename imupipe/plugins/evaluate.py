@@ -73,6 +73,9 @@ class Evaluate(Sink):
         else:
             self.series[input_id].add(batch.t_ns, as_float(batch, "dcm"))
 
+    def fail(self) -> None:
+        """A failed run scores nothing: an earlier report stays as it was."""
+
     def close(self) -> None:
         if not hasattr(self, "series") or self.results:
             return

@@ -119,6 +119,10 @@ class PlotSink(Sink):
         save_figure(self.figure, self.path, dpi=self.params.dpi)
         self.kept, self.stride = len(buf), buf.stride
 
+    def fail(self) -> None:
+        """A failed run draws nothing: an earlier image stays as it was."""
+        self.buffer = None
+
     def stats(self) -> dict:
         out: dict[str, Any] = {"samples": self.samples, "path": str(self.path)}
         if self.stride > 1:
