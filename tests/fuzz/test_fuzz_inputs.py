@@ -154,3 +154,18 @@ def test_hostile_csvs_end_in_one_line_never_a_traceback(tmp_path, seed, monkeypa
     assert not list(tmp_path.glob(".*.part"))
     res = invoke("info", name)
     assert res.exit_code in (0, 1, 2), res.output
+
+
+@pytest.mark.parametrize("seed", seeds())
+def test_names_from_files_are_escaped_on_the_terminal(tmp_path, seed, monkeypatch):
+    """A CSV header (or topic) holding escape sequences is printed escaped, never raw."""
+    monkeypatch.chdir(tmp_path)
+    r = rng(seed, "escape")
+    evil = "".join(r.choice(["\x1b[2J", "\x1b]0;owned\x07", "\x9b31m", "\x07", "\r", "x"])
+                   for _ in range(r.randint(1, 6)))
+    (tmp_path / "x.csv").write_text(
+        f"t_ns,accel_x [g],accel_y [g],accel_z [g],{evil}name [g]\n1,0,0,1,5\n"
+    )
+    for args in (["info", "x.csv"], ["convert", "x.csv", "out.mcap"]):
+        res = invoke(*args)
+        assert not any(c in res.output for c in "\x1b\x07\x9b\r"), (args, res.output)
