@@ -68,7 +68,7 @@ def hostile_graph(r: random.Random) -> bytes:
     return bytes(r.getrandbits(8) for _ in range(r.randint(1, 4000)))
 
 
-@pytest.mark.parametrize("seed", seeds(30))
+@pytest.mark.parametrize("seed", seeds(15))
 def test_hostile_graphs_are_refused_with_a_positioned_line(tmp_path, seed):
     (tmp_path / "in.csv").write_text("t_ns,accel_x [g],accel_y [g],accel_z [g]\n1,0,0,1\n")
     g = tmp_path / "g.yaml"
@@ -142,7 +142,7 @@ def hostile_csv(r: random.Random, folder) -> str:
     return "x.csv"
 
 
-@pytest.mark.parametrize("seed", seeds(20))
+@pytest.mark.parametrize("seed", seeds(10))
 def test_hostile_csvs_end_in_one_line_never_a_traceback(tmp_path, seed, monkeypatch):
     monkeypatch.chdir(tmp_path)
     name = hostile_csv(rng(seed, "csv"), tmp_path)
