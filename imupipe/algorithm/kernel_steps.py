@@ -41,7 +41,9 @@ def register_jitables() -> None:
 
     for func in _PENDING:
         if func not in _REGISTERED:
-            register_jitable(func)
+            # inlined at numba-IR level: a call per step (tuples returned through memory)
+            # would cost more than most steps themselves
+            register_jitable(inline="always")(func)
             _REGISTERED.add(func)
 
 
