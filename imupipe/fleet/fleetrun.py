@@ -125,7 +125,7 @@ def run_fleet(
         manifest.rewrite([j["input"] for j in planned])
         if ex is not None:
             ex.close()
-    workers = ex.workers if ex is not None else (n_jobs or 0)
+    workers = ex.workers if ex is not None else 0
     where = ex.where if ex is not None else ""
     summary = summarise(results, time.perf_counter() - start, workers, skipped=skipped,
                         where=where)  # fmt: skip

@@ -295,6 +295,6 @@ def summarise(
     skip = f", {skipped} skipped (done before)" if skipped else ""
     return (
         f"imupipe: {n} input{'s' if n != 1 else ''}: {ok} ok, "
-        f"{failed} failed{skip}; {samples:,} samples in {seconds:.2f} s ({rate:,.0f}/s) "
-        f"with {n_jobs} job{'s' if n_jobs != 1 else ''}{where}"
+        f"{failed} failed{skip}; {samples:,} samples in {seconds:.2f} s ({rate:,.0f}/s)"
+        + (f" with {n_jobs} job{'s' if n_jobs != 1 else ''}{where}" if n_jobs else "")
     )
