@@ -71,7 +71,7 @@ def test_s3_in_and_out_with_a_manifest_and_etags(bucket, tmp_path):
 
     code, stderr = imupipe(*args, "--skip-existing")
     assert "2 inputs: 0 ok, 1 failed, 1 skipped" in stderr
-    bucket.pipe("flights/logs/a.csv", RAW.read_bytes().replace(b"\n", b"\n", 1) + b"")  # same bytes
+    bucket.pipe("flights/logs/a.csv", RAW.read_bytes())  # uploaded again, the same bytes
     code, stderr = imupipe(*args, "--skip-existing")
     assert "1 skipped" in stderr  # same content, same etag: still done
     bucket.pipe("flights/logs/a.csv", b"".join(RAW.read_bytes().splitlines(keepends=True)[:2000]))
