@@ -311,7 +311,7 @@ def record(
         typer.Option(
             "--foxglove",
             help="also serve the live data to Foxglove (ws://localhost:8765; raw: through "
-            "the thesis algorithm too); needs imupipe[foxglove]",
+            "the thesis algorithm too); needs the foxglove extra (foxglove-sdk)",
         ),
     ] = False,
     foxglove_port: Annotated[
