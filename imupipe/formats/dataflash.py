@@ -242,7 +242,7 @@ class DataFlashLog:
             out[:] = self.buf[idx].reshape(-1)
         return out.view(fmt.dtype())
 
-    def rounds(self, names: set[str] | None) -> Iterator[ScanResult]:
+    def rounds(self, names: set[str] | None, *, end: int | None = None) -> Iterator[ScanResult]:
         """Scan the file once; yield the offsets of the records of ``names`` (None: of
         every type), in rounds of
         at most :data:`ROUND` records, in file order. FMT, FMTU, UNIT and MULT records
@@ -254,11 +254,12 @@ class DataFlashLog:
         scan = self._kernel()
         offsets = np.empty(ROUND, np.int64)
         pos = 0
-        n = self.buf.shape[0]
+        buf = self.buf if end is None else self.buf[:end]  # end: only the first bytes
+        n = buf.shape[0]
         while pos < n:
-            k, pos, skipped, cut = scan(self.buf, self._lengths, want, offsets, pos)
+            k, pos, skipped, cut = scan(buf, self._lengths, want, offsets, pos)
             self.skipped += int(skipped)
-            if cut:
+            if cut and end is None:
                 self.truncated = True
             found = offsets[:k]
             types = self.buf[found + 2] if k else np.empty(0, np.uint8)

@@ -141,16 +141,18 @@ class DataFlashSource(Source):
             raise ParamError("path", str(exc)) from None
 
     def _header_formats(self) -> dict[str, df.MessageFormat]:
-        log = self._open()
-        try:
-            full = log.buf
-            log.buf = full[:HEADER_BYTES]
-            for _ in log.rounds({"FMTU", "UNIT", "MULT"}):
-                pass
-            return dict(log.by_name)
-        finally:
-            log.buf = full
-            log.close()
+        """The FMT records (with FMTU's units): those of the first HEADER_BYTES, where
+        ArduPilot writes them; the whole file if the IMU's is not among them."""
+        for end in (HEADER_BYTES, None):
+            log = self._open()
+            try:
+                for _ in log.rounds({"FMTU", "UNIT", "MULT"}, end=end):
+                    pass
+                if "IMU" in log.by_name or end is None or len(log.buf) <= HEADER_BYTES:
+                    return dict(log.by_name)
+            finally:
+                log.close()
+        raise AssertionError("unreachable")
 
     def schema(self) -> Schema:
         if self._schema is not None:
