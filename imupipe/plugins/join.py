@@ -147,7 +147,7 @@ class JoinStage(MultiInputStage):
         assert self.aligner is not None
         self.aligner.add(input_id, batch)
         out = self.aligner.emit()
-        self.aligner.check_bounds(f"join '{self.ctx.node_id}'", self.params.max_buffer)
+        self.aligner.check_bounds("join", self.params.max_buffer)
         return out
 
     def input_ended(self, input_id: str) -> Batch | None:
