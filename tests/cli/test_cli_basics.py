@@ -96,9 +96,7 @@ def test_ctrl_c_exits_130_after_flushing_sinks(tmp_path):
     )
     proc = subprocess.Popen(
         [sys.executable, "-m", "imupipe", "run", "g.yaml"],
-        cwd=tmp_path,
-        stderr=subprocess.PIPE,
-        text=True,
+        cwd=tmp_path, stderr=subprocess.PIPE, text=True,
     )
     time.sleep(2.0)
     os.kill(proc.pid, signal.SIGINT)

@@ -43,10 +43,7 @@ def test_validate_reports_typo_cycle_unknown_input_and_mistyped_parameter(cli, t
 def test_validate_ok_and_schema(cli):
     r = cli("validate", str(REPO / "examples" / "thesis.yaml"), "--schema")
     assert r.returncode == 0, r.stderr
-    assert (
-        "angles: accel [g], gyro [deg/s]" in r.stdout
-        and "dcm [1], angles [deg], angles2 [deg]" in r.stdout
-    )
+    assert "angles: accel [g], gyro [deg/s]" in r.stdout and "dcm [1], angles [deg], angles2 [deg]" in r.stdout
     assert "ok (9 nodes)" in r.stderr
 
 

@@ -550,6 +550,7 @@ def _both_ways(data: bytes, **kw) -> None:
     assert blk.warnings == one.warnings
 
 
+
 @pytest.mark.parametrize("path", CONFORMANCE_FILES, ids=lambda p: p.stem)
 def test_blocks_see_the_same_messages_and_problems(path: Path):
     _both_ways(path.read_bytes())

@@ -70,11 +70,9 @@ def test_evaluate_command_scores_a_csv_estimate(broad, cli):
         "sinks:\n  out: {plugin: csv, inputs: [robust], path: robust.csv, fields: [dcm]}\n"
         "  t: {plugin: csv, inputs: [truth], path: t.csv}\n"
     )
-    text = (
-        text.replace("  vqf: {plugin: vqf, inputs: [imu]}\n", "")
-        .replace("  madgwick: {plugin: madgwick, inputs: [imu], beta: 0.12}\n", "")
-        .replace("  thesis: {plugin: propagate, inputs: [init], mode: thesis}\n", "")
-    )
+    text = text.replace("  vqf: {plugin: vqf, inputs: [imu]}\n", "").replace(
+        "  madgwick: {plugin: madgwick, inputs: [imu], beta: 0.12}\n", ""
+    ).replace("  thesis: {plugin: propagate, inputs: [init], mode: thesis}\n", "")
     (broad / "est.yaml").write_text(text)
     r = cli("run", "est.yaml", cwd=broad)
     assert r.returncode == 0, r.stderr
@@ -113,11 +111,9 @@ def test_robust_parameters_are_validated_and_documented(tmp_path):
 
 
 def test_evaluate_sink_needs_a_valid_truth_input(broad):
-    text = (
-        COMPARE.replace("inputs: [truth, thesis", "inputs: [imu, thesis")
-        .replace("truth: truth, path", "truth: imu, path")
-        .replace("  truth:\n    plugin: csv", "  truth_unused:\n    plugin: csv")
-    )
+    text = COMPARE.replace("inputs: [truth, thesis", "inputs: [imu, thesis").replace(
+        "truth: truth, path", "truth: imu, path"
+    ).replace("  truth:\n    plugin: csv", "  truth_unused:\n    plugin: csv")
     with pytest.raises(GraphError) as info:
         build_yaml(text, broad)
     assert "truth input 'imu' has no field 'quat_enu'" in str(info.value)
