@@ -116,9 +116,7 @@ def test_ctrl_c_exits_130_after_flushing_sinks(tmp_path, sig):
     )
     proc = subprocess.Popen(
         [sys.executable, "-m", "imupipe", "run", "g.yaml"],
-        cwd=tmp_path,
-        stderr=subprocess.PIPE,
-        text=True,
+        cwd=tmp_path, stderr=subprocess.PIPE, text=True,
     )
     try:
         _wait_until(_part_lines(tmp_path, 12), what="12 lines in the .part file")
