@@ -531,10 +531,12 @@ class McapLogWriter:
         log_time_ns: Any = None,
         frame_id: str = rc.DEFAULT_FRAME_ID,
         extras: Mapping[str, Mapping[str, Any]] | None = None,
+        encoded: Sequence[tuple[str, Any, Any, Any]] = (),
     ) -> None:
         """:meth:`write_fields` for several topics of the same rows, in log-time order
         across the topics (see :meth:`write_multi`). ``extras``: per topic, keyword
-        arguments of ``ros_codec.encode`` (``frame_id``, ``covariances``)."""
+        arguments of ``ros_codec.encode`` (``frame_id``, ``covariances``); ``encoded``:
+        more parts already serialized, as :meth:`write_multi` takes them (``/tf``)."""
         t = np.asarray(t_ns, dtype=np.int64)
         log = t if log_time_ns is None else log_time_ns
         parts = []
@@ -545,7 +547,7 @@ class McapLogWriter:
             kw = {"frame_id": frame_id, **(extras or {}).get(topic, {})}
             rows = rc.encode(topic, t_ns, fields, units, msgtype=msgtype, **kw)
             parts.append((topic, log, t, rows))
-        self.write_multi(parts)
+        self.write_multi([*parts, *encoded])
 
     def _times(self, log_time_ns: Any, publish_time_ns: Any) -> tuple[np.ndarray, np.ndarray]:
         log = np.asarray(log_time_ns, dtype=np.int64).reshape(-1)

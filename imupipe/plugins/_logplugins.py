@@ -16,6 +16,7 @@ from typing import Any
 
 from imupipe import outputs
 from imupipe.errors import SchemaMismatch
+from imupipe.formats import transforms as tf
 from imupipe.logs import streams as ls
 from imupipe.pipeline.batch import Batch
 from imupipe.pipeline.plugin import Sink, Source
@@ -112,6 +113,7 @@ class LogSink(Sink):
         assert self._w is not None and self.plan is not None
         fields, log_time = ls.encode_fields(batch, self.plan)
         extras = {t: self._extras(t) for t in self.plan.topics}
+        transforms = self._transforms(batch)
         multi = getattr(self._w, "write_fields_multi", None)
         if multi is not None:  # one log-time ordered stream across the topics (MCAP)
             multi(
@@ -120,19 +122,30 @@ class LogSink(Sink):
                 self.plan.units,
                 log_time_ns=log_time,
                 extras=extras,
+                encoded=[] if transforms is None else [(tf.TF_TOPIC, *transforms)],
             )
-            self.rows += len(batch)
-            return
-        for topic, names in self.plan.topics.items():
-            self._w.write_fields(
-                topic,
-                batch.t_ns,
-                {n: fields[n] for n in names},
-                self.plan.units,
-                log_time_ns=log_time,
-                **extras[topic],
-            )
+        else:
+            for topic, names in self.plan.topics.items():
+                self._w.write_fields(
+                    topic,
+                    batch.t_ns,
+                    {n: fields[n] for n in names},
+                    self.plan.units,
+                    log_time_ns=log_time,
+                    **extras[topic],
+                )
+            if transforms is not None:
+                log, _stamp, rows = transforms
+                self._w.write_batch(tf.TF_TOPIC, log, rows)
         self.rows += len(batch)
+
+    def _transforms(self, batch: Batch) -> tuple[Any, Any, Any] | None:
+        """(log times, stamps, TFMessage rows) of the batch's orientation, with
+        ``transforms: true`` (docs/viewing.md); else None."""
+        if not getattr(self.params, "transforms", False):
+            return None
+        assert self.plan is not None
+        return tf.tf_for_batch(batch, self.plan.log_field, self.child_frame())
 
     def _extras(self, topic: str) -> dict[str, Any]:
         """frame_id and covariances for ``topic`` (by its message type)."""

@@ -178,12 +178,6 @@ class RosbagSink(LogSink):
         return w
 
     # transforms: true (docs/viewing.md)
-    def write(self, batch: Batch, input_id: str) -> None:
-        super().write(batch, input_id)
-        if self.params.transforms:
-            assert self.plan is not None
-            log, _stamp, rows = tf.tf_for_batch(batch, self.plan.log_field, self.child_frame())
-            self._w.write_batch(tf.TF_TOPIC, log, rows)
 
 
 @hookimpl

@@ -126,6 +126,11 @@ def test_mcap_and_ros2_bag_tf_equal_the_csv_dcm(tmp_path):
                 got.append([q.x, q.y, q.z, q.w])
         assert_same_rotation(np.array(got), want)
 
+    # /tf goes into the same log-time ordered stream as the other topics
+    from tests.formats.mcap_doctor import doctor
+
+    assert doctor(tmp_path / "out.mcap") == []
+
 
 def test_transforms_need_a_dcm(tmp_path):
     text = (
