@@ -48,7 +48,7 @@ def _span(topics: list[dict[str, Any]]) -> tuple[int | None, int | None]:
 def summarize_bag(path: Path) -> dict[str, Any]:
     """The :func:`summarize_mcap` shape for a ROS 1 bag or a ROS 2 bag folder."""
     from imupipe.formats.rosbag_io import bag_topics, iter_messages
-    from imupipe.plugins.rosbag import resolve_bag
+    from imupipe.logs.inventory import resolve_bag
 
     try:
         kind, target, custom = resolve_bag(path)
