@@ -46,7 +46,8 @@ def test_the_listed_summary_is_the_commands_own(name):
 
 
 def test_no_plugins_flag_hides_third_party_plugins(monkeypatch):
-    monkeypatch.delenv("IMUPIPE_DISABLE_PLUGINS", raising=False)
+    # setenv first, so that monkeypatch restores the variable --no-plugins sets
+    monkeypatch.setenv("IMUPIPE_DISABLE_PLUGINS", "")
     from imupipe.registry import load_registry
 
     load_registry.cache_clear()
@@ -56,6 +57,9 @@ def test_no_plugins_flag_hides_third_party_plugins(monkeypatch):
         without = CliRunner().invoke(app, ["--no-plugins", "plugins"])
     finally:
         load_registry.cache_clear()
+    import os
+
+    assert os.environ["IMUPIPE_DISABLE_PLUGINS"] == "*"  # set by --no-plugins, undone after
     assert with_plugins.exit_code == 0 and "imupipe-hello" in with_plugins.output
     assert without.exit_code == 0 and "imupipe-hello" not in without.output
     assert "no third-party plugins installed" in without.output
