@@ -52,6 +52,64 @@ BUILTIN_MODULES: tuple[str, ...] = (
     "imupipe.plugins.ulog",
 )
 
+#: Every built-in plugin as (kind, name, module, summary): what listing plugins and
+#: resolving a graph's ``plugin:`` names need, without importing the module. The class
+#: is imported on first use (:attr:`PluginInfo.cls`). ``tests/pipeline/test_registry.py``
+#: checks the table against what each module's hook registers, so it cannot drift.
+BUILTIN_PLUGINS: tuple[tuple[Kind, str, str, str], ...] = (
+    ("stage", "scale", "imupipe.plugins.calibration",
+     "Unit scaling of raw counts (accel, gyro, mag via mag_ref, temp)"),
+    ("stage", "offset", "imupipe.plugins.calibration",
+     "Offset compensation: fixed, or the mean of the first N samples"),
+    ("stage", "axis_sign", "imupipe.plugins.calibration", "Axis sign alignment (+1/-1 per axis)"),
+    ("sink", "console", "imupipe.plugins.console",
+     "The thesis console print format (DCM + formula 1 and 2), on stdout or a file"),
+    ("source", "csv", "imupipe.plugins.csvfile",
+     "Read a canonical imupipe CSV, or any CSV through a column map"),
+    ("sink", "csv", "imupipe.plugins.csvfile",
+     "Write canonical imupipe CSV (atomically: temporary file, then rename)"),
+    ("source", "dataflash", "imupipe.plugins.dataflash",
+     "Read IMU, MAG and BARO records from an ArduPilot DataFlash log (.bin)"),
+    ("stage", "declination", "imupipe.plugins.declination",
+     "Magnetic declination (east positive): apply_to mag, dcm or world"),
+    ("sink", "evaluate", "imupipe.plugins.evaluate",
+     "Orientation error (BROAD metric) of estimates against a ground truth"),
+    ("sink", "foxglove", "imupipe.plugins.foxglove",
+     "Live Foxglove view: WebSocket server (ws://localhost:8765) with /tf and sensors"),
+    ("stage", "join", "imupipe.plugins.join",
+     "Align several streams on time into one (hold, nearest or linear)"),
+    ("source", "mcap", "imupipe.plugins.mcapfile",
+     "Read IMU topics from an MCAP file (any valid MCAP, also truncated ones)"),
+    ("sink", "mcap", "imupipe.plugins.mcapfile",
+     "Write MCAP (ROS 2 profile: sensor_msgs + imupipe_msgs topics)"),
+    ("stage", "dcm_init", "imupipe.plugins.orientation",
+     "Initial DCM from the mean accel and mag of the first N samples"),
+    ("stage", "propagate", "imupipe.plugins.orientation",
+     "Weighted gyro/accel/mag DCM propagation (mode: thesis or robust)"),
+    ("stage", "angles", "imupipe.plugins.orientation",
+     "Roll/pitch/yaw from the DCM (formula 1 -> angles, formula 2 -> angles2)"),
+    ("stage", "vqf", "imupipe.plugins.peers",
+     "VQF orientation filter (peer estimator; needs imupipe[estimators])"),
+    ("stage", "madgwick", "imupipe.plugins.peers",
+     "Madgwick MARG filter from ahrs (peer estimator; needs imupipe[estimators])"),
+    ("sink", "plot", "imupipe.plugins.plot",
+     "Draw orientation and sensors over time to a PNG/SVG/PDF (needs imupipe[plot])"),
+    ("source", "rosbag", "imupipe.plugins.rosbag",
+     "Read IMU topics from a ROS 1 .bag or a ROS 2 bag folder"),
+    ("sink", "rosbag", "imupipe.plugins.rosbag",
+     "Write a ROS 1 .bag or a ROS 2 bag folder (sqlite3 or mcap storage)"),
+    ("source", "serial", "imupipe.plugins.serialport",
+     "Read an ArduIMU+ V3 live over a serial port (raw, thesis, stock dialects)"),
+    ("stage", "trim", "imupipe.plugins.trim",
+     "Keep the samples between two times (seconds from the start, or absolute ns)"),
+    ("source", "ulog", "imupipe.plugins.ulog",
+     "Read IMU, magnetometer and temperature topics from a PX4 ULog file (.ulg)"),
+)  # fmt: skip
+
+#: The built-in modules that register presets (small: YAML package data); they are
+#: registered with the plugin manager at once, like entry points.
+BUILTIN_PRESET_MODULES: tuple[str, ...] = ("imupipe.plugins.presets",)
+
 #: Key of the load-error list in the ``origins`` map of :func:`make_plugin_manager`.
 LOAD_ERRORS = "load_errors"
 
@@ -69,16 +127,67 @@ class Origin:
         return f"{self.distribution} {self.version} ({self.module})"
 
 
-@dataclass(frozen=True)
 class PluginInfo:
-    kind: Kind
-    name: str
-    cls: type[Plugin]
-    origin: Origin
+    """One registered plugin. ``cls`` is the class itself, or None for a built-in
+    described by :data:`BUILTIN_PLUGINS`, whose ``module`` is imported on the first
+    access to :attr:`cls`; ``summary`` then comes from the table."""
+
+    __slots__ = ("_cls", "_summary", "kind", "module", "name", "origin")
+
+    def __init__(
+        self,
+        kind: Kind,
+        name: str,
+        cls: type[Plugin] | None,
+        origin: Origin,
+        *,
+        module: str | None = None,
+        summary: str | None = None,
+    ):
+        if cls is None and module is None:
+            raise ValueError("a PluginInfo needs its class or the module that registers it")
+        self.kind = kind
+        self.name = name
+        self.origin = origin
+        self.module = module if cls is None else cls.__module__
+        self._cls = cls
+        self._summary = summary
+
+    @property
+    def cls(self) -> type[Plugin]:
+        if self._cls is None:
+            assert self.module is not None
+            self._cls = _builtin_class(self.kind, self.name, self.module)
+        return self._cls
+
+    @property
+    def loaded(self) -> bool:
+        """True once the class is imported."""
+        return self._cls is not None
 
     @property
     def summary(self) -> str:
+        if self._summary is not None:
+            return self._summary
         return self.cls.summary
+
+    def __repr__(self) -> str:
+        return f"PluginInfo({self.kind!r}, {self.name!r}, {self.module}, {self.origin})"
+
+
+@functools.cache
+def _module_plugins(module: str) -> dict[tuple[str, str], type[Plugin]]:
+    """What the built-in ``module``'s registration hook registers, by (kind, name)."""
+    got: list[type] = []
+    importlib.import_module(module).imupipe_register_plugins(register=got.append)
+    return {(_kind_of(c), c.name): c for c in got}
+
+
+def _builtin_class(kind: Kind, name: str, module: str) -> type[Plugin]:
+    cls = _module_plugins(module).get((kind, name))
+    if cls is None:  # BUILTIN_PLUGINS out of date (a test checks it is not)
+        raise PluginLoadError(f"{module} registers no {kind} '{name}' (BUILTIN_PLUGINS is stale)")
+    return cls
 
 
 @dataclass
@@ -112,7 +221,7 @@ class Registry:
         pm.add_hookspecs(hookspecs)
         origins: dict[Any, Any] = {}
         register_file_plugin(pm, origins, path)
-        local = build_registry(pm, origins)
+        local = build_registry(pm, origins, builtins=False)
         merged = Registry(
             dict(self.plugins),
             dict(self.presets),
@@ -167,7 +276,8 @@ def _is_disabled(ep: md.EntryPoint, dist_name: str, disabled: frozenset[str]) ->
 
 
 def make_plugin_manager(*, entry_points: bool = True) -> tuple[pluggy.PluginManager, dict]:
-    """Create the pluggy manager with built-ins and (optionally) entry-point plugins.
+    """Create the pluggy manager with the built-in preset modules and (optionally)
+    entry-point plugins; the built-in plugins are added by :func:`build_registry`.
 
     Returns the manager and a map from each registered plugin object to its Origin.
     Entry points that fail to import, or that ``IMUPIPE_DISABLE_PLUGINS`` names, are
@@ -176,7 +286,7 @@ def make_plugin_manager(*, entry_points: bool = True) -> tuple[pluggy.PluginMana
     pm = pluggy.PluginManager(hookspecs.PROJECT)
     pm.add_hookspecs(hookspecs)
     origins: dict[Any, Any] = {LOAD_ERRORS: []}
-    for name in BUILTIN_MODULES:
+    for name in BUILTIN_PRESET_MODULES:
         module = importlib.import_module(name)
         pm.register(module, name=name)
         origins[id(module)] = Origin("imupipe", __version__, name, True)
@@ -241,11 +351,19 @@ def _unknown_hook(text: str) -> str:
     return f"unknown hook '{name}'" + (f" (did you mean '{hint}'?)" if hint else "")
 
 
-def build_registry(pm: pluggy.PluginManager, origins: Mapping[Any, Any]) -> Registry:
-    """Call the registration hooks of every plugin in ``pm`` (checked first)."""
+def build_registry(
+    pm: pluggy.PluginManager, origins: Mapping[Any, Any], *, builtins: bool = True
+) -> Registry:
+    """The built-in plugins (``builtins``; not imported yet), then the registration hooks
+    of every plugin in ``pm`` (checked first)."""
     check_hooks(pm)
     registry = Registry(load_errors=list(origins.get(LOAD_ERRORS, [])))
     unknown = Origin("?", "?", "?", False)
+    if builtins:
+        for kind, name, module, summary in BUILTIN_PLUGINS:
+            origin = Origin("imupipe", __version__, module, True)
+            info = PluginInfo(kind, name, None, origin, module=module, summary=summary)
+            registry.plugins[(kind, name)] = info
 
     for impl in pm.hook.imupipe_register_plugins.get_hookimpls():
         origin = origins.get(id(impl.plugin), unknown)

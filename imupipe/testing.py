@@ -39,7 +39,7 @@ from imupipe.pipeline.graph import load_graph
 from imupipe.pipeline.params import Params
 from imupipe.pipeline.plugin import Sink, Source
 from imupipe.pipeline.schema import Field, Schema
-from imupipe.registry import Registry, build_registry, make_plugin_manager
+from imupipe.registry import PluginInfo, Registry, build_registry, make_plugin_manager
 
 
 class MemorySourceParams(Params):
@@ -138,7 +138,7 @@ def with_data(registry: Registry, data: Mapping[str, Batch]) -> Registry:
     datasets = {key: (schema_of(batch), [batch]) for key, batch in data.items()}
     bound = type("MemorySource", (info.cls,), {"datasets": datasets})
     plugins = dict(registry.plugins)
-    plugins[("source", "memory")] = replace(info, cls=bound)
+    plugins[("source", "memory")] = PluginInfo(info.kind, info.name, bound, info.origin)
     return replace(registry, plugins=plugins)
 
 

@@ -11,7 +11,9 @@ from typer.testing import CliRunner
 
 from imupipe.cli.app import COMMANDS, app, load_command
 
-HEAVY = ("numpy", "numba", "mcap", "rosbags", "pydantic", "typer")
+HEAVY = ("numpy", "numba", "mcap", "rosbags", "pydantic", "typer", "scipy")
+#: what no listing or help command may import (numba alone costs 0.6-0.7 s and scipy)
+NEVER = {"numba", "mcap", "rosbags", "scipy"}
 
 
 def _modules_after(argv: list[str]) -> set[str]:
@@ -36,6 +38,26 @@ def test_version_imports_nothing_heavy_not_even_typer():
 
 def test_top_level_help_imports_no_command_module():
     assert _modules_after(["--help"]) <= {"typer"}
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["plugins"], ["plugins", "--all"], ["plugins", "show", "csv"], ["run", "--help"]],
+)
+def test_listing_commands_import_no_numba_mcap_or_rosbags(argv):
+    """Plugins are listed from the built-in table and entry points; ``plugins show csv``
+    imports the csv module only."""
+    assert not _modules_after(argv) & NEVER
+
+
+def test_a_short_run_starts_neither_numba_nor_the_unused_formats(tmp_path):
+    """examples/thesis.yaml (3,000 samples) stays on the Python kernels (the numba rule
+    of imupipe._jit) and imports only the plugins the graph names."""
+    from pathlib import Path
+
+    graph = Path(__file__).resolve().parents[2] / "examples" / "thesis.yaml"
+    loaded = _modules_after(["run", "-q", str(graph)])
+    assert not loaded & NEVER
 
 
 @pytest.mark.parametrize("name", list(COMMANDS))

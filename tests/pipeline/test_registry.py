@@ -162,3 +162,42 @@ def test_a_missing_graph_local_plugin_file_is_reported(tmp_path):
     with pytest.raises(GraphError) as info:
         build_yaml(LOCAL_GRAPH, tmp_path)
     assert "graph.yaml:3:11: plugin file not found" in str(info.value)
+
+
+def test_the_builtin_table_is_what_the_modules_register():
+    """BUILTIN_PLUGINS (read without importing the modules) says what each built-in
+    module's hook registers: kind, name, module and summary."""
+    import importlib
+
+    from imupipe.registry import BUILTIN_MODULES, BUILTIN_PLUGINS, BUILTIN_PRESET_MODULES, _kind_of
+
+    registered = set()
+    presets = set()
+    for name in BUILTIN_MODULES:
+        module = importlib.import_module(name)
+        if hasattr(module, "imupipe_register_presets"):
+            presets.add(name)
+        hook = getattr(module, "imupipe_register_plugins", None)
+        if hook is not None:
+            got: list = []
+            hook(register=got.append)
+            registered |= {(_kind_of(c), c.name, name, c.summary) for c in got}
+    assert set(BUILTIN_PLUGINS) == registered
+    assert presets == set(BUILTIN_PRESET_MODULES)
+
+
+def test_a_builtin_plugin_is_imported_on_first_use_only():
+    code = (
+        "import sys\n"
+        "from imupipe.registry import load_registry\n"
+        "reg = load_registry()\n"
+        "names = [p.name for p in reg.all()] and [p.summary for p in reg.all()]\n"
+        "assert 'imupipe.plugins.mcapfile' not in sys.modules\n"
+        "assert reg.get('source', 'mcap').cls.name == 'mcap'\n"
+        "assert 'imupipe.plugins.mcapfile' in sys.modules\n"
+        "assert 'imupipe.plugins.rosbag' not in sys.modules\n"
+    )
+    import subprocess
+    import sys
+
+    subprocess.run([sys.executable, "-c", code], check=True)
