@@ -333,12 +333,18 @@ class AtomicFile:
     :meth:`write` hands the bytes to a writer thread (the system call releases the GIL,
     so writing overlaps the next batch's work), or a function that makes them, which the
     thread calls (a compiled formatter that releases the GIL then runs beside the
-    pipeline); at most a few chunks wait in its queue, so memory stays bounded. An error
-    of the thread is raised by the next :meth:`write` or by :meth:`commit`. ``handle``
-    may be written to directly instead, but not both: the first :meth:`write` owns the
-    file from then on."""
+    pipeline); at most a few chunks wait in its queue, so memory stays bounded. When the
+    queue is full (the thread is behind), the caller runs such a function itself rather
+    than wait, so both cores format. An error of the thread is raised by the next
+    :meth:`write` or by :meth:`commit`. ``handle`` may be written to directly instead,
+    but not both: the first :meth:`write` owns the file from then on.
+
+    Every :data:`KICK_BYTES` written, the thread asks the kernel to start writing them
+    back (``posix_fadvise``, which does not wait), so that the fsync of :meth:`commit`
+    does not find the whole file still in memory."""
 
     QUEUE_CHUNKS = 4
+    KICK_BYTES = 16 << 20
 
     def __init__(self, path: Path, *, fsync_interval: float | None = None, log=None):
         self.path = path
@@ -362,14 +368,19 @@ class AtomicFile:
             )
             self._thread.start()
         assert self._queue is not None
+        if callable(data) and self._queue.full():
+            data = data()  # the writer thread is behind: format here instead of waiting
         self._queue.put(data)
 
     def _drain(self) -> None:
         assert self._queue is not None
+        kicked = written = 0
         while (data := self._queue.get()) is not None:
             if self._error is None:
                 try:
-                    self.handle.write(data() if callable(data) else data)
+                    written += self.handle.write(data() if callable(data) else data) or 0
+                    if written - kicked >= self.KICK_BYTES:
+                        kicked = self._kick_writeback(kicked, written)
                     if self.fsync_interval is not None:
                         now = time.monotonic()
                         if now - self._last_sync >= self.fsync_interval:
@@ -378,6 +389,15 @@ class AtomicFile:
                             os.fsync(self.handle.fileno())
                 except BaseException as exc:  # reported by the next write() or commit()
                     self._error = exc
+
+    def _kick_writeback(self, start: int, end: int) -> int:
+        """Start the write-back of bytes ``start:end`` of the file; returns ``end``."""
+        advise = getattr(os, "posix_fadvise", None)
+        if advise is not None:
+            with contextlib.suppress(OSError):
+                self.handle.flush()
+                advise(self.handle.fileno(), start, end - start, os.POSIX_FADV_DONTNEED)
+        return end
 
     def _stop(self) -> None:
         if self._thread is not None:

@@ -296,9 +296,9 @@ def test_sink_writes_the_same_bytes_with_either_formatter(tmp_path, monkeypatch,
     monkeypatch.setattr(csvfile.RowBlock, "render", spy)
     out = passthrough(tmp_path, "in.csv", batch_size=333)
     assert out.read_bytes() == src.read_bytes()
-    if backend == "numba":  # formatted by the kernel, on the writer thread
+    if backend == "numba":  # formatted by the kernel, on the writer thread mostly
         assert len(threads) == -(-n // 333)
-        assert threading.main_thread() not in threads
+        assert any(t is not threading.main_thread() for t in threads)
     else:
         assert threads == []
 
@@ -318,3 +318,59 @@ def test_a_formatting_error_on_the_writer_thread_reaches_commit(tmp_path):
     # what was written before the failure is kept (a full disk must not lose a recording)
     (kept,) = tmp_path.glob(".o.csv.*.part")
     assert kept == out.tmp and kept.read_bytes() == b"header\n"
+
+
+def test_a_full_queue_is_formatted_by_the_caller_in_order(tmp_path):
+    """When the writer thread is behind, the next chunk is formatted by the caller (both
+    cores format), and the file still gets every chunk in order."""
+    import threading
+
+    from imupipe.plugins.csvfile import AtomicFile
+
+    started, release = threading.Event(), threading.Event()
+    where: dict[int, threading.Thread] = {}
+
+    def first():
+        started.set()
+        release.wait()  # the writer thread is busy until the caller formats chunk `last`
+        return b"0\n"
+
+    last = AtomicFile.QUEUE_CHUNKS + 1
+
+    def chunk(i):
+        def make():
+            where[i] = threading.current_thread()
+            if i == last:
+                release.set()
+            return f"{i}\n".encode()
+
+        return make
+
+    out = AtomicFile(tmp_path / "o.csv")
+    out.write(first)
+    started.wait()
+    for i in range(1, last + 1):
+        out.write(chunk(i))
+    out.commit()
+    assert (tmp_path / "o.csv").read_bytes() == b"".join(f"{i}\n".encode() for i in range(last + 1))
+    assert where[last] is threading.main_thread()
+    assert all(where[i] is not threading.main_thread() for i in range(1, last))
+
+
+def test_the_writer_starts_the_write_back_as_it_goes(tmp_path, monkeypatch):
+    import os
+
+    from imupipe.plugins.csvfile import AtomicFile
+
+    if not hasattr(os, "posix_fadvise"):
+        pytest.skip("no posix_fadvise here")
+    calls = []
+    real = os.posix_fadvise
+    monkeypatch.setattr(os, "posix_fadvise", lambda *a: (calls.append(a[1:3]), real(*a))[1])
+    monkeypatch.setattr(AtomicFile, "KICK_BYTES", 100)
+    out = AtomicFile(tmp_path / "o.csv")
+    for _ in range(5):
+        out.write(b"x" * 60)
+    out.commit()
+    assert (tmp_path / "o.csv").read_bytes() == b"x" * 300
+    assert calls == [(0, 120), (120, 120)]
