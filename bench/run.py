@@ -279,7 +279,32 @@ def w_jit_cold() -> dict:
     return {"samples": 0, "seconds": t2 - t0, "import_s": t1 - t0, "compile_s": t2 - t1}
 
 
+def w_floor(src: str, ref: str, out: str, lib: str) -> dict:
+    """The I/O floor (issue #17): ``lib`` (polars or pyarrow) reads the graph's input CSV
+    and writes a CSV of the graph's output columns and values (``ref``, imupipe's own
+    output, loaded before the clock starts). Import and loading are not timed."""
+    if lib == "polars":
+        import polars as pl
+
+        frame = pl.read_csv(ref)
+        t0 = time.perf_counter()
+        n = pl.read_csv(src).height
+        frame.write_csv(out)
+    else:
+        import pyarrow.csv as pcsv
+
+        frame = pcsv.read_csv(ref)
+        t0 = time.perf_counter()
+        n = pcsv.read_csv(src).num_rows
+        pcsv.write_csv(frame, out)
+    seconds = time.perf_counter() - t0
+    size = Path(out).stat().st_size
+    Path(out).unlink()
+    return {"samples": n, "seconds": seconds, "bytes": size}
+
+
 WORKERS = {
+    "floor": w_floor,
     "graph": w_graph,
     "kernel": w_kernel,
     "baseline": w_baseline,
@@ -333,6 +358,28 @@ class Bench:
         result["process_s"] = wall
         if self.verbose:
             print(f"  . {name} {kwargs}: {result}", file=sys.stderr)
+        return result
+
+    def whole(self, cmd: list[str], samples: int = 0) -> dict | None:
+        """``cmd`` as a whole process, as a user runs it: wall time from spawn to exit
+        (start-up included) and the child's own CPU time and peak RSS (``wait4``)."""
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, cwd=REPO, env=self.env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE)  # fmt: skip
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        stderr = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+        if proc.stderr:
+            proc.stderr.close()
+        if proc.returncode != 0:
+            tail = "\n".join(stderr.strip().splitlines()[-5:])
+            print(f"  ! {' '.join(cmd[-2:])} failed:\n{tail}", file=sys.stderr)
+            return None
+        result = {"samples": samples, "seconds": wall, "cpu_s": usage.ru_utime + usage.ru_stime,
+                  "rss_mb": usage.ru_maxrss / 1024}  # fmt: skip
+        if self.verbose:
+            print(f"  . {' '.join(cmd[-2:])}: {result}", file=sys.stderr)
         return result
 
     def process_time(self, cmd: list[str], env: dict | None = None, repeat: int = 3) -> float:
@@ -399,6 +446,72 @@ def machine() -> dict:
     }
 
 
+# ----------------------------------------------------------------- as the user runs it
+
+
+def imupipe_command() -> list[str]:
+    """The ``imupipe`` console script of this interpreter's environment (what a user
+    types), else ``python -m imupipe``."""
+    script = Path(sys.executable).with_name("imupipe")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "imupipe"]
+
+
+def floor_lib() -> list[str]:
+    """The I/O-floor libraries installed (the ``bench`` extra installs both)."""
+    import importlib.util
+
+    return [m for m in ("polars", "pyarrow") if importlib.util.find_spec(m) is not None]
+
+
+def whole_process_runs(b: Bench, n: int, graph: str, dst: Path, src: Path, repeat: int,
+                       results: dict, notes: list[str], floor: bool = True) -> None:  # fmt: skip
+    """Issue #17: ``imupipe run -q GRAPH`` as a whole process (best of ``repeat``), the
+    I/O floor (polars or pyarrow reading ``src`` and writing ``dst``'s columns, the faster
+    of the two, best of ``repeat``), interleaved; and ``dst``'s bytes against the last
+    bench run's (its SHA-1 is kept in --out): the output must not change. ``floor``: the
+    floor's libraries hold the whole output in memory, so it is left out past 1M."""
+    import hashlib
+
+    cmd = [*imupipe_command(), "run", "-q", graph]
+    libs = floor_lib() if floor else []
+    runs: dict[str, list] = {"whole": [], **{lib: [] for lib in libs}}
+    for _ in range(repeat):
+        runs["whole"].append(b.whole(cmd, n))
+        for lib in libs:
+            runs[lib].append(b.run("floor", src=str(src), ref=str(dst), lib=lib,
+                                   out=str(dst.with_suffix(f".{lib}.csv"))))  # fmt: skip
+    results[f"whole_csv_{n}"] = fastest(runs["whole"])
+    floors = {lib: fastest(runs[lib]) for lib in libs}
+    floors = {lib: r for lib, r in floors.items() if r}
+    if floors:
+        lib = min(floors, key=lambda k: floors[k]["seconds"])
+        results[f"floor_{n}"] = {**floors[lib], "lib": lib}
+        for other, r in floors.items():
+            mb_in, mb_out = src.stat().st_size / 1e6, r["bytes"] / 1e6
+            notes.append(f"I/O floor at {n:,} samples, {other}: {r['seconds']:.2f} s "
+                         f"(reads {mb_in:.0f} MB, writes {mb_out:.0f} MB)")  # fmt: skip
+    digest = hashlib.sha1(dst.read_bytes()).hexdigest()
+    stamp = dst.with_name(dst.name + ".sha1")
+    if stamp.exists():
+        same = stamp.read_text().strip() == digest
+        notes.append(f"CSV output at {n:,} samples: "
+                     + ("byte-identical to the previous bench run's" if same
+                        else "DIFFERS from the previous bench run's"))  # fmt: skip
+        results[f"same_bytes_{n}"] = same
+    stamp.write_text(digest)
+
+
+def startup_runs(b: Bench, repeat: int = 5) -> dict[str, float]:
+    """Issue #17's start-up figures: best of ``repeat`` whole processes."""
+    cmd = imupipe_command()
+    out = {}
+    for key, argv in (("version", ["--version"]), ("help", ["--help"]),
+                      ("thesis", ["run", "-q", "examples/thesis.yaml"])):  # fmt: skip
+        runs = [b.whole([*cmd, *argv]) for _ in range(repeat)]
+        out[key] = min((r["seconds"] for r in runs if r), default=math.inf)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="imupipe performance benchmark (bench/README.md)")
     ap.add_argument("--sizes", default=None, help="comma-separated sample counts")
@@ -412,6 +525,7 @@ def main(argv: list[str] | None = None) -> int:
         help="another imupipe source tree (e.g. `git archive` of an older commit): its "
         "CSV -> CSV rows are measured too, in the same run (before/after)",
     )
+    ap.add_argument("--no-mcap", action="store_true", help="leave out the MCAP rows")
     ap.add_argument("--verbose", "-v", action="store_true")
     ap.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -440,7 +554,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"(workers run without {', '.join(b.openblas)}; see bench/README.md)")
     if b.no_bytecode:
         print("(workers run without PYTHONDONTWRITEBYTECODE; see bench/README.md)")
-    mcap = have_mcap_plugins()
+    mcap = have_mcap_plugins() and not args.no_mcap
     steal0 = cpu_steal()
     results: dict[str, dict | None] = {}
     notes: list[str] = []
@@ -504,6 +618,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.compare_to:
             results[f"old_csv_{n}"] = fastest(runs["old"])
         results["baseline"] = fastest([results["baseline"], *runs["base"]])
+        whole_process_runs(b, n, graph, dst, raw[n], repeat, results, notes,
+                           floor=n <= 1_000_000)  # fmt: skip
         dst.unlink(missing_ok=True)
         if mcap:
             src = out / f"raw-{n}.mcap"
@@ -521,6 +637,7 @@ def main(argv: list[str] | None = None) -> int:
     t_auto = b.process_time(imupipe)
     t_numba = b.process_time([*imupipe, "--set", "stages.propagate.backend=numba"])
     t_python = b.process_time(imupipe, env={"IMUPIPE_NO_NUMBA": "1"})
+    startup = startup_runs(b)
     cold_dir = Path(tempfile.mkdtemp(prefix="imupipe-numba-cold-"))
     try:
         results["jit_cold"] = b.run("jit_cold", env={"NUMBA_CACHE_DIR": str(cold_dir)})
@@ -544,6 +661,18 @@ def main(argv: list[str] | None = None) -> int:
     for n in sizes:
         r = results.get(f"csv_{n}")
         add("thesis graph CSV -> CSV", r, f"{fmt_ratio(rate(r), base)} per-sample Python")
+    for n in sizes:
+        r = results.get(f"whole_csv_{n}")
+        fl = results.get(f"floor_{n}")
+        ratio = f"{fmt_ratio(rate(r), base)} per-sample Python"
+        if r and fl:
+            ratio += f"; {r['seconds'] / fl['seconds']:.2f}x the I/O floor"
+        add("  same, `imupipe run` whole process", r, ratio)
+        r = results.get(f"csv_{n}")
+        if r and fl:
+            add("  same, in-process", r, f"{r['seconds'] / fl['seconds']:.2f}x the I/O floor")
+        if fl:
+            add(f"  I/O floor: {fl['lib']} reads the input, writes the output CSV", fl, "1.0x")
     for n in sizes:
         if f"one_core_{n}" in results:
             r = results[f"one_core_{n}"]
@@ -585,6 +714,10 @@ def main(argv: list[str] | None = None) -> int:
         f"{t_auto:.2f} s with backend auto (no numba start-up), {t_numba:.2f} s with numba "
         f"forced, {t_python:.2f} s with IMUPIPE_NO_NUMBA=1"
     )
+    shown = (("version", "--version"), ("help", "--help"),
+             ("thesis", "run -q examples/thesis.yaml"))  # fmt: skip
+    print("start-up, whole processes (best of 5): "
+          + ", ".join(f"`imupipe {a}` {startup[k]:.2f} s" for k, a in shown))  # fmt: skip
     jc = results.get("jit_cold")
     if jc:
         notes.append(
@@ -630,10 +763,30 @@ def main(argv: list[str] | None = None) -> int:
     for key in [k for k in results if k.startswith(("csv_", "mcap_"))]:
         if results[key]:
             goals.append((f"{key} peak RSS <= 300 MB", results[key]["rss_mb"] <= 300))
+    goals += issue17_goals(results, sizes, base, startup)
     print("goals: " + "; ".join(f"{g}: {'yes' if ok else 'NO'}" for g, ok in goals))
     if args.json:
         args.json.write_text(json.dumps({"machine": info, "results": results}, indent=1))
     return 0
+
+
+def issue17_goals(results: dict, sizes: list[int], base: float | None,
+                  startup: dict[str, float]) -> list[tuple[str, bool]]:  # fmt: skip
+    """Issue #17's acceptance, from this run's figures."""
+    goals = [("`imupipe --version` <= 0.25 s", startup["version"] <= 0.25),
+             ("`imupipe run examples/thesis.yaml` <= 0.6 s", startup["thesis"] <= 0.6)]  # fmt: skip
+    n = 1_000_000 if 1_000_000 in sizes else min(sizes)
+    whole, inproc, fl = (results.get(f"{k}_{n}") for k in ("whole_csv", "csv", "floor"))
+    if whole and base:
+        goals.append((f"CSV -> CSV at {n:,}, whole process >= 20x per-sample Python",
+                      rate(whole) >= 20 * base))  # fmt: skip
+    if whole and fl:
+        goals.append(("whole process <= 2x the I/O floor", whole["seconds"] <= 2 * fl["seconds"]))
+    if inproc and fl:
+        goals.append(("in-process <= 1.5x the I/O floor", inproc["seconds"] <= 1.5 * fl["seconds"]))
+    for key in [k for k in results if k.startswith("same_bytes_")]:
+        goals.append((f"CSV output at {key[11:]} unchanged", bool(results[key])))
+    return goals
 
 
 if __name__ == "__main__":
