@@ -166,16 +166,28 @@ class CsvSource(Source):
         parser = ChunkParser(str(self.path), width, dtypes, self.params.delimiter, header)
         compiled = self._compiled()
         pending: Batch | None = None
-        with open_bytes(self.path) as fh:
+        with contextlib.ExitStack() as stack:
+            fh = stack.enter_context(open_bytes(self.path))
             head = fh.readline()
             if b"\r" in head.removesuffix(b"\r\n"):  # old Mac line ends (CR only)
                 yield from self._batches_by_line(layout, parser, batch_size)
                 return
-            for data, first, lines, unterminated in iter_blocks(fh, 2, name=str(self.path)):
-                if unterminated:
-                    parts = self._last_line(parser, data, first)
+            blocks = iter_blocks(fh, 2, name=str(self.path))
+            if compiled:  # a long file: read and parse the next blocks on a second core
+                blocks = read_ahead(
+                    (b if b[3] else (b, list(parser.parse_block(*b[:3], compiled=True))))
+                    for b in blocks
+                )
+                stack.callback(blocks.close)  # the thread stops before the file closes
+            for block in blocks:
+                if len(block) == 2:  # parsed by the read-ahead thread
+                    parts = block[1]
                 else:
-                    parts = parser.parse_block(data, first, lines, compiled=compiled)
+                    data, first, lines, unterminated = block
+                    if unterminated:
+                        parts = self._last_line(parser, data, first)
+                    else:
+                        parts = parser.parse_block(data, first, lines, compiled=compiled)
                 for cols, present, line, table in parts:
                     n = len(cols[0]) if cols else 0
                     if not n:
@@ -306,6 +318,52 @@ class CsvSource(Source):
         if self.skipped_truncated:
             out["truncated_last_line_skipped"] = self.skipped_truncated
         return out
+
+
+#: Blocks (about 1 MB each) the read-ahead thread of :func:`read_ahead` may be ahead by.
+READ_AHEAD_BLOCKS = 2
+
+
+def read_ahead(items: Iterator, depth: int = READ_AHEAD_BLOCKS) -> Iterator:
+    """``items``, computed on a thread of its own at most ``depth`` items ahead: reading
+    (a system call) and the compiled parser release the GIL, so they overlap the stages
+    on another core. An exception of ``items`` is raised here, at its place in the
+    sequence; closing this generator (an error downstream, Ctrl-C) stops the thread."""
+    q: queue.Queue = queue.Queue(depth)
+    stop = threading.Event()
+    end = object()
+
+    def produce() -> None:
+        try:
+            for item in items:
+                while not stop.is_set():
+                    try:
+                        q.put((item, None), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put((end, None))
+        except BaseException as exc:  # handed to the consumer, raised there
+            q.put((end, exc))
+
+    thread = threading.Thread(target=produce, name="csv read-ahead", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item, exc = q.get()
+            if item is end:
+                if exc is not None:
+                    raise exc
+                return
+            yield item
+    finally:
+        stop.set()
+        with contextlib.suppress(queue.Empty):
+            while True:  # let a producer blocked on a full queue see the stop
+                q.get_nowait()
+        thread.join()
 
 
 class CsvSinkParams(Params):

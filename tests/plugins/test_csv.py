@@ -374,3 +374,64 @@ def test_the_writer_starts_the_write_back_as_it_goes(tmp_path, monkeypatch):
     out.commit()
     assert (tmp_path / "o.csv").read_bytes() == b"x" * 300
     assert calls == [(0, 120), (120, 120)]
+
+
+def test_read_ahead_keeps_order_raises_in_place_and_stops_when_closed():
+    import threading
+
+    from imupipe.plugins.csvfile import read_ahead
+
+    assert list(read_ahead(iter(range(50)))) == list(range(50))
+
+    def failing():
+        yield 1
+        yield 2
+        raise ValueError("bad block")
+
+    got = []
+    with pytest.raises(ValueError, match="bad block"):
+        for x in read_ahead(failing()):
+            got.append(x)
+    assert got == [1, 2]
+
+    produced = []
+
+    def endless():
+        i = 0
+        while True:
+            produced.append(i)
+            yield i
+            i += 1
+
+    before = threading.active_count()
+    it = read_ahead(endless(), depth=2)
+    assert next(it) == 0
+    it.close()  # an error downstream: the thread stops, at most a few items ahead
+    assert threading.active_count() == before
+    assert len(produced) <= 5
+
+
+@pytest.mark.parametrize("bad_row", [None, 30_000, 69_999])
+def test_a_long_raw_csv_through_the_read_ahead_path(tmp_path, monkeypatch, bad_row):
+    """The compiled parser on the read-ahead thread: same bytes as the input, and a bad
+    cell anywhere is the same one-line error with its line number."""
+    pytest.importorskip("numba")
+    import imupipe.plugins.csvfile as csvfile
+
+    monkeypatch.setattr(csvfile, "auto_backend", lambda *a, **k: "numba")
+    rng = np.random.default_rng(5)
+    n = 70_000  # several 1 MB blocks
+    rows = rng.integers(-30000, 30000, (n, 10))
+    lines = [f"{i * 20_000_000}," + ",".join(map(str, r)) for i, r in enumerate(rows)]
+    if bad_row is not None:
+        lines[bad_row] = lines[bad_row].replace(",", ",x", 1)
+    src = tmp_path / "in.csv"
+    src.write_text(RAW_HEADER + "\n".join(lines) + "\n")
+    if bad_row is None:
+        assert passthrough(tmp_path, "in.csv").read_bytes() == src.read_bytes()
+        return
+    from imupipe.errors import NodeError
+
+    with pytest.raises(NodeError) as info:
+        passthrough(tmp_path, "in.csv")
+    assert f"in.csv:{bad_row + 2}:" in str(info.value)
