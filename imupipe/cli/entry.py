@@ -1,10 +1,13 @@
 """The ``imupipe`` console script. It answers ``imupipe --version`` without importing
 Typer, and Ctrl-C (or SIGTERM, SIGHUP) while Python is still importing the command line
 gives one line, not a traceback. Everything else goes to the Typer application in
-:mod:`imupipe.cli.app`, whose commands are imported lazily."""
+:mod:`imupipe.cli.app`, whose commands are imported lazily; at the end the process's
+objects are frozen out of the garbage collector, so that exiting does not take longer
+than the run's own end."""
 
 from __future__ import annotations
 
+import gc
 import signal
 import sys
 
@@ -29,7 +32,12 @@ def main() -> None:
     except KeyboardInterrupt:
         sys.stderr.write("imupipe: interrupted while starting; nothing was done\n")
         sys.exit(128 + int(got[0]))
-    app_main()
+    try:
+        app_main()
+    finally:
+        # The interpreter's shutdown collections would walk every object alive now, and
+        # numba leaves about a million (0.3-1 s after a long run); the work is done.
+        gc.freeze()
 
 
 if __name__ == "__main__":
