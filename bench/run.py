@@ -23,6 +23,7 @@ ratios, not the absolute rates. Method and caveats: bench/README.md.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -360,13 +361,26 @@ class Bench:
             print(f"  . {name} {kwargs}: {result}", file=sys.stderr)
         return result
 
-    def whole(self, cmd: list[str], samples: int = 0) -> dict | None:
+    def whole(self, cmd: list[str], samples: int = 0, rss: bool = True) -> dict | None:
         """``cmd`` as a whole process, as a user runs it: wall time from spawn to exit
-        (start-up included) and the child's own CPU time and peak RSS (``wait4``)."""
+        (start-up included), the child's own CPU time (``wait4``) and, with ``rss``, its
+        peak RSS: ``VmHWM`` of /proc/PID/status, read every 10 ms until it exits
+        (``wait4``'s ``ru_maxrss`` would count this big parent's memory, which the child
+        shares between fork and exec)."""
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, cwd=REPO, env=self.env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE)  # fmt: skip
-        _, status, usage = os.wait4(proc.pid, 0)
+        peak_kb = 0
+        status_file = Path(f"/proc/{proc.pid}/status")
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG if rss else 0)
+            if pid:
+                break
+            with contextlib.suppress(OSError, ValueError, IndexError):
+                for line in status_file.read_text().splitlines():
+                    if line.startswith("VmHWM:"):
+                        peak_kb = max(peak_kb, int(line.split()[1]))
+            time.sleep(0.01)
         wall = time.perf_counter() - t0
         proc.returncode = os.waitstatus_to_exitcode(status)
         stderr = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
@@ -377,7 +391,7 @@ class Bench:
             print(f"  ! {' '.join(cmd[-2:])} failed:\n{tail}", file=sys.stderr)
             return None
         result = {"samples": samples, "seconds": wall, "cpu_s": usage.ru_utime + usage.ru_stime,
-                  "rss_mb": usage.ru_maxrss / 1024}  # fmt: skip
+                  "rss_mb": peak_kb / 1024 if rss else math.nan}  # fmt: skip
         if self.verbose:
             print(f"  . {' '.join(cmd[-2:])}: {result}", file=sys.stderr)
         return result
@@ -507,7 +521,7 @@ def startup_runs(b: Bench, repeat: int = 5) -> dict[str, float]:
     out = {}
     for key, argv in (("version", ["--version"]), ("help", ["--help"]),
                       ("thesis", ["run", "-q", "examples/thesis.yaml"])):  # fmt: skip
-        runs = [b.whole([*cmd, *argv]) for _ in range(repeat)]
+        runs = [b.whole([*cmd, *argv], rss=False) for _ in range(repeat)]
         out[key] = min((r["seconds"] for r in runs if r), default=math.inf)
     return out
 
