@@ -338,7 +338,11 @@ MEASURE = textwrap.dedent(
     for args in cases:
         res = r.invoke(app, args)
         tb = res.exception is not None and not isinstance(res.exception, SystemExit)
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024
+        # VmHWM: this process's own peak since exec; ru_maxrss also counts the parent's
+        # memory (a big pytest process), shared between fork and exec
+        status = open("/proc/self/status").read() if os.path.exists("/proc/self/status") else ""
+        hwm = [int(x.split()[1]) for x in status.splitlines() if x.startswith("VmHWM:")]
+        peak = (hwm[0] if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) // 1024
         last = (res.output.strip().splitlines() or [""])[-1]
         print(f"{' '.join(args)}\t{res.exit_code}\t{tb}\t{peak}\t{last}", flush=True)
     '''
