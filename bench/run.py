@@ -704,7 +704,8 @@ def main(argv: list[str] | None = None) -> int:
         if mcap:
             add("thesis graph MCAP -> MCAP", r, f"{fmt_ratio(rate(r), base)} per-sample Python")
         else:
-            rows.append(("thesis graph MCAP -> MCAP", f"{n:,}", "n/a (no mcap plugin)", *[""] * 4))
+            why = "n/a (--no-mcap)" if args.no_mcap else "n/a (no mcap plugin)"
+            rows.append(("thesis graph MCAP -> MCAP", f"{n:,}", why, *[""] * 4))
     for n in sizes:
         if f"conv_{n}" in results:
             add("(input prep: raw CSV -> MCAP)", results[f"conv_{n}"], "")
