@@ -36,7 +36,7 @@ def main() -> None:
         app_main()
     finally:
         # The interpreter's shutdown collections would walk every object alive now, and
-        # numba leaves about a million (0.3-1 s after a long run); the work is done.
+        # numba leaves over 100,000 (0.3-1 s after a long run); the work is done.
         gc.freeze()
 
 

@@ -127,7 +127,7 @@ class Executor:
 
     def _round(self, streams: dict[str, Iterator[Batch]], first: bool) -> None:
         """One batch from each source, pushed through the graph. In the first round the
-        kernels load (numba's start-up makes about a million objects, which would
+        kernels load (numba's start-up makes over 100,000 objects, which would
         trigger full collections); afterwards what is alive is frozen out of the garbage
         collector for the rest of the run, whose full collections would otherwise walk
         it all again and again (undone at the end of the run)."""
