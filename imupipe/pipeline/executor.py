@@ -11,7 +11,6 @@ source is closed.
 from __future__ import annotations
 
 import contextlib
-import gc
 import logging
 import time
 from collections.abc import Iterator
@@ -51,8 +50,6 @@ class Executor:
         self.batch_size = batch_size
         self.progress = progress
         self.discard_on_error = discard_on_error
-        self._frozen = False
-        self._round_samples = 0
         self._pending = {node_id: len(graph.spec.nodes[node_id].inputs) for node_id in graph.nodes}
         #: stages that get the input id with each batch (MultiInputStage)
         self._multi = {
@@ -113,50 +110,21 @@ class Executor:
             for node_id, src in self.graph.sources().items()
         }
         total = 0
-        first = True
-        try:
-            while streams:
-                self._round(streams, first)
-                total += self._round_samples
-                first = False
-        finally:
-            if self._frozen:
-                gc.unfreeze()
-                self._frozen = False
+        while streams:
+            for node_id in list(streams):
+                try:
+                    batch = self._call(node_id, next, streams[node_id])
+                except StopIteration:
+                    del streams[node_id]
+                    self._end(node_id)
+                    continue
+                self._check(node_id, batch)
+                if len(batch):
+                    total += len(batch)
+                    if self.progress is not None:
+                        self.progress.advance(len(batch))
+                    self._push(node_id, batch)
         return total
-
-    def _round(self, streams: dict[str, Iterator[Batch]], first: bool) -> None:
-        """One batch from each source, pushed through the graph. In the first round the
-        kernels load (numba's start-up makes over 100,000 objects, which would
-        trigger full collections); afterwards what is alive is frozen out of the garbage
-        collector for the rest of the run, whose full collections would otherwise walk
-        it all again and again (undone at the end of the run)."""
-        self._round_samples = 0
-        collect = first and gc.isenabled()
-        if collect:
-            gc.disable()  # numba's start-up would trigger full collections meanwhile
-        try:
-            self._round_once(streams)
-        finally:
-            if collect:
-                gc.freeze()
-                self._frozen = True
-                gc.enable()
-
-    def _round_once(self, streams: dict[str, Iterator[Batch]]) -> None:
-        for node_id in list(streams):
-            try:
-                batch = self._call(node_id, next, streams[node_id])
-            except StopIteration:
-                del streams[node_id]
-                self._end(node_id)
-                continue
-            self._check(node_id, batch)
-            if len(batch):
-                self._round_samples += len(batch)
-                if self.progress is not None:
-                    self.progress.advance(len(batch))
-                self._push(node_id, batch)
 
     def _push(self, from_id: str, batch: Batch) -> None:
         for child_id in self.graph.children[from_id]:

@@ -159,38 +159,3 @@ def test_batch_concat_and_masks():
     assert c.mask("x").tolist() == [False, True, True, True]
     assert c.slice(1, 3).mask("x").tolist() == [True, True]
 
-
-@pytest.mark.parametrize("fail", [False, True])
-def test_the_collector_is_left_as_it_was_found(tmp_path, fail):
-    """The run freezes the objects alive after its first round (numba's start-up) out of
-    the garbage collector; the end of the run, also a failed one, undoes it."""
-    import gc
-
-    assert gc.isenabled() and gc.get_freeze_count() == 0
-    graph = f"""
-        imupipe: 1
-        sources: {{imu: {{plugin: memory, data: d}}}}
-        stages: {{s: {{plugin: {"explode" if fail else "times, factor: 1"}, inputs: [imu]}}}}
-        sinks: {{out: {{plugin: memory, inputs: [s]}}}}
-        """
-    batch = make_batch(1000)
-    seen = []
-    import imupipe.pipeline.executor as executor
-
-    real = executor.Executor._round_once
-
-    def spy(self, streams):
-        seen.append((gc.isenabled(), gc.get_freeze_count() > 0))
-        return real(self, streams)
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(executor.Executor, "_round_once", spy)
-        if fail:
-            with pytest.raises(NodeError, match="boom"):  # on the second batch
-                run_yaml(graph, tmp_path, registry=REG, data={"d": batch}, batch_size=100)
-        else:
-            run_yaml(graph, tmp_path, registry=REG, data={"d": batch}, batch_size=100)
-    assert gc.isenabled() and gc.get_freeze_count() == 0
-    assert seen[0] == (False, False)  # the first round: no collections meanwhile
-    if not fail:
-        assert set(seen[1:]) == {(True, True)}  # then collections skip the frozen objects
