@@ -158,4 +158,3 @@ def test_batch_concat_and_masks():
     c = Batch.concat([a, b])
     assert c.mask("x").tolist() == [False, True, True, True]
     assert c.slice(1, 3).mask("x").tolist() == [True, True]
-
