@@ -131,24 +131,11 @@ def _drop_digit(vr, vp, vm, last_removed, vr_trailing_zeros):
     return vr // _U10, vp // _U10, vm // _U10, vr % _U10, vr_trailing_zeros
 
 
-@register_jitable
-def _shortest(bits):
-    """Ryū's d2d: the shortest decimal ``digits · 10^exponent`` that reads back to the
-    positive finite, non-zero double with these bits. Returns (digits, exponent)."""
-    mantissa = bits & _M52
-    exponent = np.int64((bits >> _U52) & _M11)
-    if exponent == 0:
-        e2 = 1 - 1023 - 52 - 2
-        m2 = mantissa
-    else:
-        e2 = exponent - 1023 - 52 - 2
-        m2 = _HIDDEN | mantissa
-    even = (m2 & _U1) == _U0
+@register_jitable(inline="always")
+def _interval(m2, e2, mm_shift):
+    """Step 3 of Ryū: the interval ``[vm, vp]`` around ``vr = 4·m2``, scaled by 10^-e10.
+    Returns (vr, vp, vm, e10, q)."""
     mv = _U4 * m2
-    mm_shift = _U1 if (mantissa != _U0 or exponent <= 1) else _U0
-    vm_trailing_zeros = False
-    vr_trailing_zeros = False
-    # the step's interval [vm, vp] around vr, scaled by a power of 10 (10^-e10)
     if e2 >= 0:
         q = ((e2 * 78913) >> 18) - (1 if e2 > 3 else 0)
         e10 = q
@@ -165,7 +152,17 @@ def _shortest(bits):
     vr = _mul_shift64(mv, lo, hi, shift)
     vp = _mul_shift64(mv + _U2, lo, hi, shift)
     vm = _mul_shift64(mv - _U1 - mm_shift, lo, hi, shift)
-    # are the dropped digits all zero? (only then can ties and bounds be exact)
+    return vr, vp, vm, e10, q
+
+
+@register_jitable(inline="always")
+def _dropped_digits_zero(m2, e2, q, mm_shift, even):
+    """Are the digits the scaling dropped all zero? Only then can ties and bounds be
+    exact. Returns (vm_trailing_zeros, vr_trailing_zeros, vp_decrement)."""
+    mv = _U4 * m2
+    vm_trailing_zeros = False
+    vr_trailing_zeros = False
+    vp_down = _U0
     if e2 >= 0:
         if q <= 21:
             if mv % _U5 == _U0:
@@ -173,51 +170,85 @@ def _shortest(bits):
             elif even:
                 vm_trailing_zeros = _pow5_factor(mv - _U1 - mm_shift) >= q
             elif _pow5_factor(mv + _U2) >= q:
-                vp -= _U1
+                vp_down = _U1
     elif q <= 1:
         vr_trailing_zeros = True
         if even:
             vm_trailing_zeros = mm_shift == _U1
         else:
-            vp -= _U1
+            vp_down = _U1
     elif q < 63:
         vr_trailing_zeros = (mv & ((_U1 << np.uint64(q)) - _U1)) == _U0
+    return vm_trailing_zeros, vr_trailing_zeros, vp_down
 
+
+@register_jitable(inline="always")
+def _shortest_general(vr, vp, vm, vm_trailing_zeros, vr_trailing_zeros, even):
+    """Step 4, the general case (rare): drop digits while tracking trailing zeros, for
+    exact ties. Returns (digits, removed)."""
     removed = 0
     last_removed = _U0
-    if vm_trailing_zeros or vr_trailing_zeros:
-        # the general case (rare): track trailing zeros for exact ties
-        while vp // _U10 > vm // _U10:
-            vm_trailing_zeros &= vm % _U10 == _U0
+    while vp // _U10 > vm // _U10:
+        vm_trailing_zeros &= vm % _U10 == _U0
+        vr, vp, vm, last_removed, vr_trailing_zeros = _drop_digit(
+            vr, vp, vm, last_removed, vr_trailing_zeros
+        )
+        removed += 1
+    if vm_trailing_zeros:
+        while vm % _U10 == _U0:
             vr, vp, vm, last_removed, vr_trailing_zeros = _drop_digit(
                 vr, vp, vm, last_removed, vr_trailing_zeros
             )
             removed += 1
-        if vm_trailing_zeros:
-            while vm % _U10 == _U0:
-                vr, vp, vm, last_removed, vr_trailing_zeros = _drop_digit(
-                    vr, vp, vm, last_removed, vr_trailing_zeros
-                )
-                removed += 1
-        if vr_trailing_zeros and last_removed == _U5 and vr % _U2 == _U0:
-            last_removed = _U4  # round half to even
-        up = (vr == vm and (not even or not vm_trailing_zeros)) or last_removed >= _U5
-        output = vr + (_U1 if up else _U0)
+    if vr_trailing_zeros and last_removed == _U5 and vr % _U2 == _U0:
+        last_removed = _U4  # round half to even
+    up = (vr == vm and (not even or not vm_trailing_zeros)) or last_removed >= _U5
+    return vr + (_U1 if up else _U0), removed
+
+
+@register_jitable(inline="always")
+def _shortest_common(vr, vp, vm):
+    """Step 4, the common case: no ties possible, drop digits two at a time first.
+    Returns (digits, removed)."""
+    removed = 0
+    round_up = False
+    if vp // _U100 > vm // _U100:
+        round_up = vr % _U100 >= _U50
+        vr //= _U100
+        vp //= _U100
+        vm //= _U100
+        removed += 2
+    while vp // _U10 > vm // _U10:
+        round_up = vr % _U10 >= _U5
+        vr //= _U10
+        vp //= _U10
+        vm //= _U10
+        removed += 1
+    return vr + (_U1 if (vr == vm or round_up) else _U0), removed
+
+
+@register_jitable
+def _shortest(bits):
+    """Ryū's d2d: the shortest decimal ``digits · 10^exponent`` that reads back to the
+    positive finite, non-zero double with these bits. Returns (digits, exponent).
+    The steps follow ryu/d2d.c: decode, interval, trailing zeros, digit removal."""
+    mantissa = bits & _M52
+    exponent = np.int64((bits >> _U52) & _M11)
+    if exponent == 0:
+        e2 = 1 - 1023 - 52 - 2
+        m2 = mantissa
     else:
-        round_up = False
-        if vp // _U100 > vm // _U100:
-            round_up = vr % _U100 >= _U50
-            vr //= _U100
-            vp //= _U100
-            vm //= _U100
-            removed += 2
-        while vp // _U10 > vm // _U10:
-            round_up = vr % _U10 >= _U5
-            vr //= _U10
-            vp //= _U10
-            vm //= _U10
-            removed += 1
-        output = vr + (_U1 if (vr == vm or round_up) else _U0)
+        e2 = exponent - 1023 - 52 - 2
+        m2 = _HIDDEN | mantissa
+    even = (m2 & _U1) == _U0
+    mm_shift = _U1 if (mantissa != _U0 or exponent <= 1) else _U0
+    vr, vp, vm, e10, q = _interval(m2, e2, mm_shift)
+    vm_trailing_zeros, vr_trailing_zeros, vp_down = _dropped_digits_zero(m2, e2, q, mm_shift, even)
+    vp -= vp_down
+    if vm_trailing_zeros or vr_trailing_zeros:
+        output, removed = _shortest_general(vr, vp, vm, vm_trailing_zeros, vr_trailing_zeros, even)
+    else:
+        output, removed = _shortest_common(vr, vp, vm)
     return output, e10 + removed
 
 
