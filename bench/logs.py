@@ -32,7 +32,6 @@ import csv
 import hashlib
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -50,7 +49,11 @@ HEADER = (
 
 
 def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    """This process's peak RSS: VmHWM, since Linux carries ``ru_maxrss`` over ``exec``
+    from the (v)forking parent."""
+    with open("/proc/self/status") as status:
+        hwm = next(line for line in status if line.startswith("VmHWM:"))
+    return int(hwm.split()[1]) / 1024  # kB
 
 
 # ------------------------------------------------------------------------ data

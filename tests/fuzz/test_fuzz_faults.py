@@ -325,7 +325,7 @@ HOSTILE = textwrap.dedent(
 
 MEASURE = textwrap.dedent(
     r'''
-    import os, resource, sys
+    import os, sys
     from typer.testing import CliRunner
     from imupipe.cli.app import app
     r = CliRunner()
@@ -338,7 +338,11 @@ MEASURE = textwrap.dedent(
     for args in cases:
         res = r.invoke(app, args)
         tb = res.exception is not None and not isinstance(res.exception, SystemExit)
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024
+        # VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the (v)forking
+        # parent, so the size of the test run that started this script would count
+        with open("/proc/self/status") as status:
+            hwm = next(line for line in status if line.startswith("VmHWM:"))
+        peak = int(hwm.split()[1]) // 1024
         last = (res.output.strip().splitlines() or [""])[-1]
         print(f"{' '.join(args)}\t{res.exit_code}\t{tb}\t{peak}\t{last}", flush=True)
     '''

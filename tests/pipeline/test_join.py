@@ -171,7 +171,7 @@ def test_stalled_input_stops_the_run_naming_it(tmp_path):
 
 STALL_SCRIPT = textwrap.dedent(
     """
-    import resource, sys
+    import sys
     from collections.abc import Iterator
     import numpy as np
     from types import ModuleType
@@ -211,7 +211,11 @@ STALL_SCRIPT = textwrap.dedent(
         run_graph(built, batch_size=4096)
     except NodeError as exc:
         print("ERROR:", exc)
-    print("MAXRSS_KB:", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    # VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the (v)forking
+    # parent, so a test run's own size would count
+    with open("/proc/self/status") as status:
+        hwm = next(line for line in status if line.startswith("VmHWM:"))
+    print("MAXRSS_KB:", int(hwm.split()[1]))
     """
 )
 
