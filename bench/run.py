@@ -258,7 +258,7 @@ def w_jit_cold() -> dict:
 
     t1 = time.perf_counter()
     from imupipe.algorithm import angles, dcm
-    from imupipe.formats import csv_codec, mcap_read
+    from imupipe.formats import csv_codec, mcap_blocks
     from imupipe.pipeline.batch import Batch
     from imupipe.pipeline.schema import Field, Schema
 
@@ -274,7 +274,7 @@ def w_jit_cold() -> dict:
     batch = Batch(d["t_ns"][:3], {"gyro": d["gyro"][:3]})
     csv_codec.RowBlock(batch, Schema((Field("gyro", (3,), "deg/s"),))).render()
     empty = [np.empty(1, t) for t in (np.uint8, np.int64, np.int64, np.int64, np.uint64)]
-    dcm.jit_kernel(mcap_read._scan_records)(np.zeros(0, np.uint8), *empty)
+    dcm.jit_kernel(mcap_blocks.scan_records)(np.zeros(0, np.uint8), *empty)
     t2 = time.perf_counter()
     return {"samples": 0, "seconds": t2 - t0, "import_s": t1 - t0, "compile_s": t2 - t1}
 

@@ -23,7 +23,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from imupipe.formats.mcap_read import Channel, Schema, scan_mcap
+from imupipe.formats.mcap_read import McapChannel, McapSchema, scan_mcap
 
 __all__ = [
     "IMU_TYPES",
@@ -188,12 +188,12 @@ def summarize_mcap(
     }
 
 
-def _log_times_per_channel(scan: Any) -> dict[int, tuple[Channel, Schema | None, array]]:
+def _log_times_per_channel(scan: Any) -> dict[int, tuple[McapChannel, McapSchema | None, array]]:
     """id(channel object) -> (channel, schema, log times), in one pass over the messages;
     the scan hands out one Channel object per definition, so identity is a cheap key on
     the hot path."""
-    per_channel: dict[int, tuple[Channel, Schema | None, array]] = {}
-    last_ch: Channel | None = None
+    per_channel: dict[int, tuple[McapChannel, McapSchema | None, array]] = {}
+    last_ch: McapChannel | None = None
     append = None
     for m in scan:
         ch = m[0]
@@ -208,13 +208,13 @@ def _log_times_per_channel(scan: Any) -> dict[int, tuple[Channel, Schema | None,
 
 
 def _topic_groups(
-    scan: Any, per_channel: dict[int, tuple[Channel, Schema | None, array]]
+    scan: Any, per_channel: dict[int, tuple[McapChannel, McapSchema | None, array]]
 ) -> dict[tuple[str, str | None, str], tuple[list[int], list[array]]]:
     """Channels grouped by what a user sees: topic, type, encoding (channels defined but
     empty too) -> (channel ids, arrays of log times)."""
     groups: dict[tuple[str, str | None, str], tuple[list[int], list[array]]] = {}
 
-    def add(ch: Channel, sch: Schema | None) -> list[array]:
+    def add(ch: McapChannel, sch: McapSchema | None) -> list[array]:
         key = (ch.topic, sch.name if sch else None, ch.message_encoding)
         ids, arrs = groups.setdefault(key, ([], []))
         if ch.id not in ids:

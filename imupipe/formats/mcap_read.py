@@ -19,11 +19,16 @@ Robustness:
 * chunk CRCs are checked (when non-zero); a chunk that fails its CRC or does not
   decompress is skipped with a warning rather than yielding corrupt messages.
 
-Speed: for a long log, ``McapScan(..., blocks=True)`` finds a chunk's records with
-one numba kernel and yields each run of one channel's messages as a
+Speed: this hand-written reader is 6-100x faster than the ``mcap`` library's. For a
+long log, :meth:`McapScan.iter_blocks` finds a chunk's records with one numba kernel
+(:mod:`~imupipe.formats.mcap_blocks`) and yields each run of one channel's messages as a
 :class:`MessageBlock` of arrays (log times, payloads), with no Python object per
 message; the ``mcap`` source uses it for long logs. Every file gives the same messages,
 warnings and truncation either way (tested on the conformance suite).
+
+Layout: :mod:`~imupipe.formats.mcap_records` (opcodes, record types, parsers),
+:mod:`~imupipe.formats.mcap_blocks` (the array scan of a chunk) and this module, the
+state machine (buffering, chunks, damage, the summary).
 
 Use :func:`scan_mcap` when you want to look at ``.truncated`` / ``.warnings`` after
 iterating, or :func:`iter_mcap`, which does the same and also emits a
@@ -33,76 +38,69 @@ iterating, or :func:`iter_mcap`, which does the same and also emits a
 from __future__ import annotations
 
 import io
-import itertools
 import os
 import struct
 import warnings as _warnings
 import zlib
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
-from typing import IO, Any, NamedTuple
+from typing import IO, Any
 
 import lz4.frame
-import numpy as np
 import zstandard
+
+from imupipe.formats import mcap_blocks
+from imupipe.formats.mcap_blocks import BLOCKS_MAX_CHUNK
+from imupipe.formats.mcap_records import (
+    CHUNK_FIXED,
+    MAGIC,
+    MSG_FIXED,
+    OP_ATTACHMENT,
+    OP_ATTACHMENT_INDEX,
+    OP_CHANNEL,
+    OP_CHUNK,
+    OP_CHUNK_INDEX,
+    OP_DATA_END,
+    OP_FOOTER,
+    OP_HEADER,
+    OP_MESSAGE,
+    OP_MESSAGE_INDEX,
+    OP_METADATA,
+    OP_METADATA_INDEX,
+    OP_NAMES,
+    OP_SCHEMA,
+    OP_STATISTICS,
+    OP_SUMMARY_OFFSET,
+    REC_HDR,
+    REC_MSG,
+    U64,
+    Cursor,
+    Malformed,
+    McapChannel,
+    McapError,
+    McapMessage,
+    McapSchema,
+    McapWarning,
+    MessageBlock,
+    new_message,
+    parse_channel,
+    parse_footer,
+    parse_schema,
+    parse_statistics,
+    parse_summary,
+)
 
 __all__ = [
     "MAGIC",
-    "Channel",
+    "McapChannel",
     "McapError",
     "McapMessage",
     "McapScan",
+    "McapSchema",
     "McapWarning",
     "MessageBlock",
-    "Schema",
     "iter_mcap",
     "scan_mcap",
 ]
-
-MAGIC = b"\x89MCAP0\r\n"
-
-# Opcodes (mcap.dev/spec).
-OP_HEADER = 0x01
-OP_FOOTER = 0x02
-OP_SCHEMA = 0x03
-OP_CHANNEL = 0x04
-OP_MESSAGE = 0x05
-OP_CHUNK = 0x06
-OP_MESSAGE_INDEX = 0x07
-OP_CHUNK_INDEX = 0x08
-OP_ATTACHMENT = 0x09
-OP_ATTACHMENT_INDEX = 0x0A
-OP_STATISTICS = 0x0B
-OP_METADATA = 0x0C
-OP_METADATA_INDEX = 0x0D
-OP_SUMMARY_OFFSET = 0x0E
-OP_DATA_END = 0x0F
-
-_OP_NAMES = {
-    OP_HEADER: "Header",
-    OP_FOOTER: "Footer",
-    OP_SCHEMA: "Schema",
-    OP_CHANNEL: "Channel",
-    OP_MESSAGE: "Message",
-    OP_CHUNK: "Chunk",
-    OP_MESSAGE_INDEX: "MessageIndex",
-    OP_CHUNK_INDEX: "ChunkIndex",
-    OP_ATTACHMENT: "Attachment",
-    OP_ATTACHMENT_INDEX: "AttachmentIndex",
-    OP_STATISTICS: "Statistics",
-    OP_METADATA: "Metadata",
-    OP_METADATA_INDEX: "MetadataIndex",
-    OP_SUMMARY_OFFSET: "SummaryOffset",
-    OP_DATA_END: "DataEnd",
-}
-
-_REC_HDR = struct.Struct("<BQ")  # opcode, content length
-# A record header immediately followed by a Message body: opcode, length, channel_id,
-# sequence, log_time, publish_time. One unpack per message on the hot path.
-_REC_MSG = struct.Struct("<BQHIQQ")
-_MSG_FIXED = 22  # channel_id u16 + sequence u32 + log_time u64 + publish_time u64
-_CHUNK_FIXED = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression len
-_U64 = struct.Struct("<Q")
 
 _BLOCK = 1 << 20  # read-ahead size of the top-level record buffer
 _PIECE = 64 << 20  # largest single read() on streams of unknown length
@@ -113,218 +111,15 @@ DEFAULT_MAX_RECORD_SIZE = 64 << 20
 #: records other than messages (zero-length padding, unknown opcodes) allowed in one
 #: chunk before the rest of the chunk is given up (a flood of them would take minutes)
 MAX_OTHER_RECORDS = 100_000
-#: the array scan of a chunk needs ~4 bytes of index per byte of chunk: bigger chunks
-#: (rare, or hostile) are read message by message
-_BLOCKS_MAX_CHUNK = 16 << 20
 
 
-class McapError(ValueError):
-    """The input is not an MCAP file (bad magic) or cannot be read at all."""
-
-
-class McapWarning(UserWarning):
-    """The MCAP file is damaged (truncated, bad CRC, malformed records); data was recovered."""
-
-
-class _Malformed(Exception):
-    pass
-
-
-@dataclass(frozen=True, slots=True)
-class Schema:
-    id: int
-    name: str
-    encoding: str
-    data: bytes
-
-
-@dataclass(frozen=True, slots=True, eq=True)
-class Channel:
-    id: int
-    topic: str
-    message_encoding: str
-    metadata: dict[str, str] = field(default_factory=dict, hash=False)
-    schema_id: int = 0
-
-
-class McapMessage(NamedTuple):
-    """One message, in file order. ``data`` is a ``bytes`` copy (safe to keep)."""
-
-    channel: Channel
-    schema: Schema | None
-    sequence: int
-    log_time: int
-    publish_time: int
-    data: bytes
-
-    @property
-    def topic(self) -> str:
-        return self.channel.topic
-
-    @property
-    def channel_id(self) -> int:
-        return self.channel.id
-
-
-_new_message = tuple.__new__
-
-
-@dataclass(frozen=True, slots=True)
-class MessageBlock:
-    """Consecutive messages of one channel inside a chunk, as arrays (what
-    ``McapScan(..., blocks=True)`` yields for chunked data): no Python object per
-    message."""
-
-    channel: Channel
-    schema: Schema | None
-    log_times: np.ndarray  # (n,) uint64
-    payloads: np.ndarray | list[bytes]  # (n, size) uint8 when the sizes are equal
-
-    @property
-    def topic(self) -> str:
-        return self.channel.topic
-
-    def __len__(self) -> int:
-        return int(self.log_times.shape[0])
-
-
-def _scan_records(data, op, body, end, cid, log):  # pragma: no cover - numba
-    """Record boundaries of decompressed chunk ``data`` (uint8): per record its opcode,
-    body start and end, and for a Message its channel id and log time. Stops at a
-    record that runs past the end. Returns (records, bytes consumed)."""
-    n = data.shape[0]
-    off = 0
-    k = 0
-    while off + 9 <= n:
-        ln = np.uint64(0)
-        for b in range(8):
-            ln |= np.uint64(data[off + 1 + b]) << np.uint64(8 * b)
-        if ln > np.uint64(n - off - 9):
-            break
-        e = off + 9 + np.int64(ln)
-        o = data[off]
-        op[k] = o
-        body[k] = off + 9
-        end[k] = e
-        if o == 5 and ln >= np.uint64(22):
-            cid[k] = np.int64(data[off + 9]) | (np.int64(data[off + 10]) << 8)
-            t = np.uint64(0)
-            for b in range(8):
-                t |= np.uint64(data[off + 15 + b]) << np.uint64(8 * b)
-            log[k] = t
-        else:
-            cid[k] = -1
-        off = e
-        k += 1
-    return k, off
-
-
-# --------------------------------------------------------------------------- parsing
-
-
-class _Cur:
-    """Bounds-checked little-endian cursor over ``buf[pos:end]`` (for the rare records)."""
-
-    __slots__ = ("buf", "end", "pos")
-
-    def __init__(self, buf: Any, pos: int, end: int) -> None:
-        self.buf = buf
-        self.pos = pos
-        self.end = end
-
-    def _take(self, n: int) -> int:
-        p = self.pos
-        if n < 0 or p + n > self.end:
-            raise _Malformed("field runs past the end of its record")
-        self.pos = p + n
-        return p
-
-    def u8(self) -> int:
-        return self.buf[self._take(1)]
-
-    def u16(self) -> int:
-        return struct.unpack_from("<H", self.buf, self._take(2))[0]
-
-    def u32(self) -> int:
-        return struct.unpack_from("<I", self.buf, self._take(4))[0]
-
-    def u64(self) -> int:
-        return struct.unpack_from("<Q", self.buf, self._take(8))[0]
-
-    def raw(self, n: int) -> bytes:
-        p = self._take(n)
-        return bytes(self.buf[p : p + n])
-
-    def string(self) -> str:
-        return self.raw(self.u32()).decode("utf-8", "replace")
-
-    def bytes4(self) -> bytes:
-        return self.raw(self.u32())
-
-    def str_map(self) -> dict[str, str]:
-        n = self.u32()
-        sub = _Cur(self.buf, self._take(n), self.pos)
-        out: dict[str, str] = {}
-        while sub.pos < sub.end:
-            k = sub.string()
-            out[k] = sub.string()
-        return out
-
-    def u16_u64_map(self) -> dict[int, int]:
-        n = self.u32()
-        sub = _Cur(self.buf, self._take(n), self.pos)
-        out: dict[int, int] = {}
-        while sub.pos < sub.end:
-            k = sub.u16()
-            out[k] = sub.u64()
-        return out
-
-
-def _parse_schema(c: _Cur) -> Schema:
-    sid = c.u16()
-    name = c.string()
-    enc = c.string()
-    return Schema(sid, name, enc, c.bytes4())
-
-
-def _parse_channel(c: _Cur) -> Channel:
-    cid = c.u16()
-    sid = c.u16()
-    topic = c.string()
-    enc = c.string()
-    return Channel(cid, topic, enc, c.str_map(), sid)
-
-
-def _parse_statistics(c: _Cur) -> dict[str, Any]:
-    return {
-        "message_count": c.u64(),
-        "schema_count": c.u16(),
-        "channel_count": c.u32(),
-        "attachment_count": c.u32(),
-        "metadata_count": c.u32(),
-        "chunk_count": c.u32(),
-        "message_start_time": c.u64(),
-        "message_end_time": c.u64(),
-        "channel_message_counts": c.u16_u64_map(),
-    }
-
-
-def _parse_chunk_index(c: _Cur) -> dict[str, Any]:
-    return {
-        "message_start_time": c.u64(),
-        "message_end_time": c.u64(),
-        "chunk_start_offset": c.u64(),
-        "chunk_length": c.u64(),
-        "message_index_offsets": c.u16_u64_map(),
-        "message_index_length": c.u64(),
-        "compression": c.string(),
-        "compressed_size": c.u64(),
-        "uncompressed_size": c.u64(),
-    }
-
-
-def _parse_footer(c: _Cur) -> dict[str, int]:
-    return {"summary_start": c.u64(), "summary_offset_start": c.u64(), "summary_crc": c.u32()}
+_SUMMARY_MAX = 256 << 20  # a summary section claiming more is not read
+# records always loaded, however large (the others are skipped past _SKIP_THRESHOLD)
+_NEEDED = frozenset(
+    (OP_CHUNK, OP_MESSAGE, OP_SCHEMA, OP_CHANNEL, OP_STATISTICS, OP_HEADER, OP_FOOTER)
+)
+# what _load_record did
+_LOADED, _SKIPPED, _STOP, _CUT_CHUNK = range(4)
 
 
 # --------------------------------------------------------------------------- the scan
@@ -355,10 +150,9 @@ class McapScan:
     With ``topics`` given, only messages on those topics are yielded; if the file is
     seekable and has a chunk index, chunks holding none of them are not decompressed.
 
-    With ``blocks=True`` the messages inside chunks come as :class:`MessageBlock` runs
-    (one per run of consecutive messages of a channel; their records are found by a
-    numba kernel), the rare messages outside chunks still as :class:`McapMessage`: the
-    fast way to read a long log. Both ways see the same messages and problems.
+    :meth:`iter_blocks` instead gives the messages inside chunks as
+    :class:`MessageBlock` runs: the fast way to read a long log. Both ways see the
+    same messages and problems.
     """
 
     def __init__(
@@ -369,7 +163,6 @@ class McapScan:
         validate_crc: bool = True,
         warn: bool = False,
         max_record_size: int = DEFAULT_MAX_RECORD_SIZE,
-        blocks: bool = False,
     ) -> None:
         if isinstance(source, (str, os.PathLike)):
             self.path: str | None = os.fspath(source)
@@ -385,7 +178,7 @@ class McapScan:
         self._validate_crc = validate_crc
         self._warn = warn
         self._max_record = max_record_size
-        self._blocks = blocks
+        self._blocks = False  # set by the first iteration: iter_blocks() or not
 
         self.truncated = False
         self.truncated_at: int | None = None
@@ -406,21 +199,22 @@ class McapScan:
         self.attachment_index_count = 0
         self.metadata_index_count = 0
         self.chunks_skipped = 0
-        self.channels: dict[int, Channel] = {}
-        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, McapChannel] = {}
+        self.schemas: dict[int, McapSchema] = {}
         #: chunks whose messages were dropped (bad CRC, no decompression, ...): dicts of
         #: offset, start/end (log times, None when unknown), topics (None: unknown),
         #: reason
         self.lost: list[dict[str, Any]] = []
 
-        # channel id -> (Channel, Schema | None) for channels whose messages we yield
-        self._targets: dict[int, tuple[Channel, Schema | None]] = {}
+        # channel id -> (McapChannel, McapSchema | None) for channels whose messages we yield
+        self._targets: dict[int, tuple[McapChannel, McapSchema | None]] = {}
         self._unknown_warned: set[int] = set()
         self._trunc_reason = ""
         self._summary: dict[str, Any] | None = None  # footer-located summary (lazy)
         self._in_summary = False
         self._aborted = False
         self._finished = False
+        self._junk = 0  # top-level records of no known kind
 
         try:
             self._origin = 0
@@ -445,18 +239,36 @@ class McapScan:
         except BaseException:
             self._close()
             raise
-        self._gen = self._run()
+        self._gen: Iterator[Any] | None = None
 
     # -- iteration -------------------------------------------------------------------
 
     def __iter__(self) -> Iterator[McapMessage]:
+        return self._generator(False)
+
+    def iter_blocks(self) -> Iterator[MessageBlock | McapMessage]:
+        """The messages inside chunks as :class:`MessageBlock` runs (one per run of
+        consecutive messages of a channel, found by a numba kernel), the rare messages
+        outside chunks as :class:`McapMessage`: the fast way to read a long log. It
+        sees the same messages and problems as iterating the scan itself."""
+        return self._generator(True)
+
+    def _generator(self, blocks: bool) -> Iterator[Any]:
+        """The single pass, started on first use in the way asked for."""
+        if self._gen is None:
+            self._blocks = blocks
+            self._gen = self._run()
+        elif blocks != self._blocks:
+            raise RuntimeError("a McapScan is read either by message or by block, not both")
         return self._gen
 
     def __next__(self) -> McapMessage:
-        return next(self._gen)
+        return next(self._generator(False))
 
     def close(self) -> None:
         """Stop early and release the file (also done when iteration ends)."""
+        if self._gen is None:
+            self._gen = self._run()  # never started: closing it runs nothing
         self._gen.close()
         self._close()
 
@@ -468,7 +280,7 @@ class McapScan:
 
     def read_all(self) -> McapScan:
         """Run the scan to the end, discarding messages (for the structure/counters)."""
-        for _ in self._gen:
+        for _ in self._generator(self._blocks):
             pass
         return self
 
@@ -579,13 +391,13 @@ class McapScan:
 
     # -- channels --------------------------------------------------------------------
 
-    def _add_schema(self, s: Schema) -> None:
+    def _add_schema(self, s: McapSchema) -> None:
         if s.id == 0:
             self._problem("a Schema record uses the reserved id 0; ignored")
             return
         self.schemas[s.id] = s
 
-    def _add_channel(self, ch: Channel) -> None:
+    def _add_channel(self, ch: McapChannel) -> None:
         old = self.channels.get(ch.id)
         if old is not None and old == ch and ch.id in self._targets:
             return  # a repeat (in another chunk or the summary)
@@ -605,7 +417,7 @@ class McapScan:
         else:
             self._targets.pop(ch.id, None)
 
-    def _unknown_channel(self, cid: int) -> tuple[Channel, Schema | None] | None:
+    def _unknown_channel(self, cid: int) -> tuple[McapChannel, McapSchema | None] | None:
         """A message on a channel id never defined before it (invalid, but recoverable)."""
         ch = self._summary_lookup().get("channels", {}).get(cid)
         if cid not in self._unknown_warned:
@@ -623,7 +435,7 @@ class McapScan:
                     "reading them with an empty topic"
                 )
         if ch is None:
-            ch = Channel(cid, "", "", {}, 0)
+            ch = McapChannel(id=cid, topic="", message_encoding="", metadata={}, schema_id=0)
         else:
             sch = self._summary_lookup().get("schemas", {}).get(ch.schema_id)
             if sch is not None and ch.schema_id not in self.schemas:
@@ -639,83 +451,68 @@ class McapScan:
         self._summary = {}
         if not self._seekable or self.file_size is None or self._f is None:
             return self._summary
-        f = self._f
-        here = f.tell()
+        here = self._f.tell()
         try:
-            tail_len = 9 + 20 + len(MAGIC)
-            if self.file_size < len(MAGIC) + tail_len:
-                return self._summary
-            f.seek(self._origin + self.file_size - tail_len)
-            tail = f.read(tail_len)
-            if len(tail) != tail_len or tail[-8:] != MAGIC or tail[0] != OP_FOOTER:
-                return self._summary
-            (length,) = _U64.unpack_from(tail, 1)
-            if length < 20:
-                return self._summary
-            footer = _parse_footer(_Cur(tail, 9, 29))
-            start = footer["summary_start"]
-            stop = footer["summary_offset_start"] or (self.file_size - tail_len)
-            if not start or not (len(MAGIC) <= start < stop <= self.file_size - tail_len):
-                return self._summary
-            if stop - start > 256 << 20:
-                return self._summary
-            f.seek(self._origin + start)
-            blob = f.read(stop - start)
-            if footer["summary_crc"] and self._validate_crc:
-                # the CRC covers the summary and summary offset sections and the
-                # footer up to its CRC field
-                rest_len = self.file_size - tail_len - stop
-                crc = zlib.crc32(blob)
-                if rest_len > 256 << 20:
-                    return self._summary
-                crc = zlib.crc32(f.read(rest_len), crc) if rest_len else crc
-                crc = zlib.crc32(tail[: 1 + 8 + 16], crc)
-                if crc != footer["summary_crc"]:
-                    self._problem(
-                        "the summary section fails its CRC; ignored it (the data section "
-                        "was read on its own)"
-                    )
-                    return self._summary
-            schemas: dict[int, Schema] = {}
-            channels: dict[int, Channel] = {}
-            chunk_index: dict[int, dict[str, Any]] = {}
-            pos = 0
-            while pos + 9 <= len(blob):
-                op, ln = _REC_HDR.unpack_from(blob, pos)
-                body, end = pos + 9, pos + 9 + ln
-                if end > len(blob):
-                    break
-                try:
-                    if op == OP_SCHEMA:
-                        s = _parse_schema(_Cur(blob, body, end))
-                        schemas[s.id] = s
-                    elif op == OP_CHANNEL:
-                        c = _parse_channel(_Cur(blob, body, end))
-                        channels[c.id] = c
-                    elif op == OP_CHUNK_INDEX:
-                        ci = _parse_chunk_index(_Cur(blob, body, end))
-                        chunk_index[ci["chunk_start_offset"]] = ci
-                except _Malformed:
-                    pass
-                pos = end
-            # Skipping chunks loses the Schema/Channel records inside them, so it is only
-            # safe when the summary repeats every channel (and schema) the chunks use.
-            used = {cid for ci in chunk_index.values() for cid in ci["message_index_offsets"]}
-            skip_ok = all(
-                cid in channels
-                and (channels[cid].schema_id == 0 or channels[cid].schema_id in schemas)
-                for cid in used
-            )
-            self._summary = {
-                "schemas": schemas,
-                "channels": channels,
-                "chunks": chunk_index if skip_ok else {},
-            }
+            blob = self._summary_blob()
         except (OSError, ValueError):
-            pass
+            blob = None
         finally:
-            f.seek(here)
+            self._f.seek(here)
+        if blob is None:
+            return self._summary
+        schemas, channels, chunk_index = parse_summary(blob)
+        # Skipping chunks loses the Schema/Channel records inside them, so it is only
+        # safe when the summary repeats every channel (and schema) the chunks use.
+        used = {cid for ci in chunk_index.values() for cid in ci["message_index_offsets"]}
+        skip_ok = all(
+            cid in channels and (channels[cid].schema_id == 0 or channels[cid].schema_id in schemas)
+            for cid in used
+        )
+        self._summary = {
+            "schemas": schemas,
+            "channels": channels,
+            "chunks": chunk_index if skip_ok else {},
+        }
         return self._summary
+
+    def _summary_blob(self) -> bytes | None:
+        """The summary section's bytes, located by the footer and checked against its
+        CRC; None when the file has none (or it is implausible or fails its CRC)."""
+        f = self._f
+        size = self.file_size
+        assert size is not None
+        tail_len = 9 + 20 + len(MAGIC)
+        if size < len(MAGIC) + tail_len:
+            return None
+        f.seek(self._origin + size - tail_len)
+        tail = f.read(tail_len)
+        if len(tail) != tail_len or tail[-8:] != MAGIC or tail[0] != OP_FOOTER:
+            return None
+        if U64.unpack_from(tail, 1)[0] < 20:
+            return None
+        footer = parse_footer(Cursor(tail, 9, 29))
+        start = footer["summary_start"]
+        stop = footer["summary_offset_start"] or (size - tail_len)
+        if not start or not (len(MAGIC) <= start < stop <= size - tail_len):
+            return None
+        rest_len = size - tail_len - stop
+        if stop - start > _SUMMARY_MAX or rest_len > _SUMMARY_MAX:
+            return None
+        f.seek(self._origin + start)
+        blob = f.read(stop - start)
+        if footer["summary_crc"] and self._validate_crc:
+            # the CRC covers the summary and summary offset sections and the footer up
+            # to its CRC field
+            crc = zlib.crc32(blob)
+            crc = zlib.crc32(f.read(rest_len), crc) if rest_len else crc
+            crc = zlib.crc32(tail[: 1 + 8 + 16], crc)
+            if crc != footer["summary_crc"]:
+                self._problem(
+                    "the summary section fails its CRC; ignored it (the data section "
+                    "was read on its own)"
+                )
+                return None
+        return blob
 
     def _chunk_wanted(self, offset: int) -> bool:
         """False only when the chunk index proves the chunk has no wanted message."""
@@ -737,12 +534,12 @@ class McapScan:
     def _chunk_records(self, buf: bytes, body: int, end: int, rec_off: int) -> bytes | None:
         """Decompressed records of a complete Chunk record ``buf[body:end]``."""
         try:
-            c = _Cur(buf, body, end)
-            _start, _stop, usize, crc, clen = _CHUNK_FIXED.unpack_from(buf, c._take(32))
+            c = Cursor(buf, body, end)
+            _start, _stop, usize, crc, clen = CHUNK_FIXED.unpack_from(buf, c._take(32))
             comp = c.raw(clen).decode("utf-8", "replace")
             rlen = c.u64()
             p = c._take(rlen)
-        except (_Malformed, struct.error):
+        except (Malformed, struct.error):
             self._problem(f"malformed Chunk record at byte {rec_off}; skipped")
             self._lose(rec_off, None, None, "malformed")
             return None
@@ -821,11 +618,11 @@ class McapScan:
     def _partial_chunk_records(self, buf: bytes, body: int, avail_end: int, rec_off: int) -> bytes:
         """What can be decoded from a Chunk record cut short by the end of the file."""
         try:
-            c = _Cur(buf, body, avail_end)
-            _start, _stop, usize, _crc, clen = _CHUNK_FIXED.unpack_from(buf, c._take(32))
+            c = Cursor(buf, body, avail_end)
+            _start, _stop, usize, _crc, clen = CHUNK_FIXED.unpack_from(buf, c._take(32))
             comp = c.raw(clen).decode("utf-8", "replace")
             rlen = c.u64()
-        except (_Malformed, struct.error):
+        except (Malformed, struct.error):
             return b""
         self.chunk_count += 1
         self.compressions[comp] = self.compressions.get(comp, 0) + 1
@@ -845,17 +642,17 @@ class McapScan:
 
     def _chunk_messages(self, data: bytes, rec_off: int, partial: bool) -> Iterator[Any]:
         """Messages in the decompressed records of one chunk (the hot loop)."""
-        if self._blocks and len(data) <= _BLOCKS_MAX_CHUNK:
+        if self._blocks and len(data) <= BLOCKS_MAX_CHUNK:
             yield from self._chunk_blocks(data, rec_off, partial)
             return
         n = len(data)
         off = 0
         k = 0
-        unpack_msg = _REC_MSG.unpack_from
-        unpack_hdr = _REC_HDR.unpack_from
+        unpack_msg = REC_MSG.unpack_from
+        unpack_hdr = REC_HDR.unpack_from
         targets_get = self._targets.get
         channels = self.channels
-        new = _new_message
+        new = new_message
         M = McapMessage
         other = 0
         try:
@@ -904,29 +701,19 @@ class McapScan:
             self.message_count += k
 
     def _chunk_blocks(self, data: bytes, rec_off: int, partial: bool) -> Iterator[Any]:
-        """:meth:`_chunk_messages` as :class:`MessageBlock` runs (``blocks=True``)."""
-        from imupipe._jit import jit_kernel
-
-        buf = np.frombuffer(data, np.uint8)
-        most = len(data) // 9 + 1
-        op = np.empty(most, np.uint8)
-        body = np.empty(most, np.int64)
-        end = np.empty(most, np.int64)
-        cid = np.empty(most, np.int64)
-        log = np.empty(most, np.uint64)
-        k, off = jit_kernel(_scan_records)(buf, op, body, end, cid, log)
-        # runs of one channel's messages; every other record is a run of its own
-        key = np.where(cid[:k] >= 0, cid[:k], -1 - np.arange(k))
-        cuts = [0, *(np.flatnonzero(key[1:] != key[:-1]) + 1).tolist(), k] if k else []
+        """:meth:`_chunk_messages` as :class:`MessageBlock` runs (:meth:`iter_blocks`)."""
+        recs = mcap_blocks.scan_chunk(data)
         other = 0
-        for a, b in itertools.pairwise(cuts):
-            c = int(cid[a])
+        for a, b in mcap_blocks.runs(recs):
+            c = int(recs.cid[a])
             if c < 0:
                 other += 1
                 if other > MAX_OTHER_RECORDS:
                     self._flood(rec_off)
                     return
-                self._inner_record(data, int(op[a]), int(body[a]), int(end[a]), rec_off)
+                self._inner_record(
+                    data, int(recs.op[a]), int(recs.body[a]), int(recs.end[a]), rec_off
+                )
                 continue
             t = self._targets.get(c)
             if t is None:
@@ -937,12 +724,12 @@ class McapScan:
                     continue
             self.message_count += b - a
             yield MessageBlock(
-                t[0], t[1], log[a:b].copy(), _payloads(buf, data, body[a:b] + _MSG_FIXED, end[a:b])
+                t[0], t[1], recs.log[a:b].copy(), mcap_blocks.payloads(recs, data, a, b)
             )
-        if off != len(data) and not partial:
+        if recs.consumed != len(data) and not partial:
             self._problem(
-                f"Chunk at byte {rec_off}: {len(data) - off} stray bytes at the end of its "
-                "records; ignored"
+                f"Chunk at byte {rec_off}: {len(data) - recs.consumed} stray bytes at the end "
+                "of its records; ignored"
             )
 
     def _flood(self, rec_off: int) -> None:
@@ -955,14 +742,14 @@ class McapScan:
     def _inner_record(self, data: bytes, op: int, body: int, end: int, rec_off: int) -> None:
         try:
             if op == OP_SCHEMA:
-                self._add_schema(_parse_schema(_Cur(data, body, end)))
+                self._add_schema(parse_schema(Cursor(data, body, end)))
             elif op == OP_CHANNEL:
-                self._add_channel(_parse_channel(_Cur(data, body, end)))
+                self._add_channel(parse_channel(Cursor(data, body, end)))
             elif op == OP_MESSAGE:
                 self._problem(f"Chunk at byte {rec_off}: a Message record too short; skipped")
             # anything else inside a chunk is not allowed by the spec: ignore it
-        except _Malformed:
-            name = _OP_NAMES.get(op, f"opcode {op:#04x}")
+        except Malformed:
+            name = OP_NAMES.get(op, f"opcode {op:#04x}")
             self._problem(f"Chunk at byte {rec_off}: malformed {name} record; skipped")
 
     # -- top level -------------------------------------------------------------------
@@ -970,11 +757,11 @@ class McapScan:
     def _top_record(self, buf: bytes, op: int, body: int, end: int, rec_off: int) -> None:
         """Every top-level record except Message and Chunk (handled inline)."""
         try:
-            c = _Cur(buf, body, end)
+            c = Cursor(buf, body, end)
             if op == OP_SCHEMA:
-                self._add_schema(_parse_schema(c))
+                self._add_schema(parse_schema(c))
             elif op == OP_CHANNEL:
-                self._add_channel(_parse_channel(c))
+                self._add_channel(parse_channel(c))
             elif op == OP_MESSAGE_INDEX:
                 self.message_index_count += 1
             elif op == OP_HEADER:
@@ -986,7 +773,7 @@ class McapScan:
             elif op == OP_METADATA:
                 self.metadata_count += 1
             elif op == OP_STATISTICS:
-                self.statistics = _parse_statistics(c)
+                self.statistics = parse_statistics(c)
                 self.has_summary = True
             elif op == OP_CHUNK_INDEX:
                 self.chunk_index_count += 1
@@ -1000,13 +787,15 @@ class McapScan:
             elif op == OP_SUMMARY_OFFSET:
                 pass
             # unknown opcodes are skipped, as the spec asks
-        except _Malformed:
-            name = _OP_NAMES.get(op, f"opcode {op:#04x}")
+        except Malformed:
+            name = OP_NAMES.get(op, f"opcode {op:#04x}")
             self._problem(f"malformed {name} record at byte {rec_off}; skipped")
         if self._in_summary and op in (OP_SCHEMA, OP_CHANNEL):
             self.has_summary = True
 
-    def _run(self) -> Iterator[McapMessage]:
+    def _run(self) -> Iterator[Any]:
+        """The state machine over the top-level records (the hot path for messages
+        outside chunks; chunks go to :meth:`_chunk_messages`)."""
         buf = b""
         pos = 0
         base = len(MAGIC)  # file offset (from the origin) of buf[0]
@@ -1015,27 +804,22 @@ class McapScan:
             if self._first is None:  # truncated inside the opening magic
                 consumed = self._pos_in_file
                 return
-            unpack_msg = _REC_MSG.unpack_from
-            unpack_hdr = _REC_HDR.unpack_from
-            new = _new_message
+            unpack_msg = REC_MSG.unpack_from
+            unpack_hdr = REC_HDR.unpack_from
+            new = new_message
             M = McapMessage
-            junk = 0
             while True:
                 n = len(buf)
                 if pos + 31 > n:
                     # refill, keeping the unread tail
-                    more = self._read(_BLOCK)
-                    buf = buf[pos:] + more
+                    buf = buf[pos:] + self._read(_BLOCK)
                     base += pos
                     pos = 0
                     n = len(buf)
                     if n < 9:
-                        rec_off = base
-                        consumed = rec_off
-                        if n == 0:
-                            self._set_truncated(rec_off, "no Footer record")
-                        else:
-                            self._set_truncated(rec_off, "cut inside a record header")
+                        consumed = base
+                        why = "no Footer record" if n == 0 else "cut inside a record header"
+                        self._set_truncated(base, why)
                         return
                 if pos + 31 <= n:
                     op, ln, cid, seq, lt, pt = unpack_msg(buf, pos)
@@ -1045,60 +829,25 @@ class McapScan:
                 end = body + ln
                 if end > n:
                     rec_off = base + pos
-                    if ln > self._max_record:
-                        consumed = rec_off
-                        self._problem(
-                            f"record at byte {rec_off} claims {ln} bytes; treating the rest "
-                            "of the file as damaged"
-                        )
-                        self._set_truncated(rec_off, "a record with an impossible length")
-                        return
-                    if ln > _SKIP_THRESHOLD and op not in (
-                        OP_CHUNK,
-                        OP_MESSAGE,
-                        OP_SCHEMA,
-                        OP_CHANNEL,
-                        OP_STATISTICS,
-                        OP_HEADER,
-                        OP_FOOTER,
-                    ):
-                        # a big record we do not need (attachment, unknown): skip it
-                        missing = end - n
-                        if self._skip(missing) < missing:
-                            consumed = rec_off
-                            name = _OP_NAMES.get(op, f"opcode {op:#04x}")
-                            self._set_truncated(rec_off, f"cut inside a {name} record")
-                            return
-                        if op == OP_ATTACHMENT:
-                            self.attachment_count += 1
-                        elif op == OP_METADATA:
-                            self.metadata_count += 1
-                        buf = b""
-                        base = rec_off + 9 + ln
-                        pos = 0
-                        continue
-                    # load the whole record (and keep reading ahead)
-                    more = self._read(max(end - n, _BLOCK))
-                    buf = buf[pos:] + more
-                    base += pos
+                    buf, base, got = self._load_record(buf, base, pos, op, ln)
                     pos = 0
-                    body = 9
-                    end = body + ln
-                    n = len(buf)
-                    if end > n:
+                    if got == _SKIPPED:
+                        continue
+                    if got != _LOADED:
                         consumed = rec_off
-                        name = _OP_NAMES.get(op, f"opcode {op:#04x}")
-                        self._set_truncated(rec_off, f"cut inside a {name} record")
-                        if op == OP_CHUNK and not self._in_summary:
-                            data = self._partial_chunk_records(buf, body, n, rec_off)
+                        if got == _CUT_CHUNK:
+                            data = self._partial_chunk_records(buf, 9, len(buf), rec_off)
                             if data:
                                 yield from self._chunk_messages(data, rec_off, True)
                         return
-                    if op == OP_MESSAGE and ln >= _MSG_FIXED:
+                    n = len(buf)
+                    body = 9
+                    end = body + ln
+                    if op == OP_MESSAGE and ln >= MSG_FIXED:
                         cid, seq, lt, pt = unpack_msg(buf, 0)[2:]
                 # a complete record buf[pos : end]
                 if op == OP_MESSAGE:
-                    if ln < _MSG_FIXED:
+                    if ln < MSG_FIXED:
                         self._problem(f"Message record at byte {base + pos} too short; skipped")
                         pos = end
                         continue
@@ -1108,7 +857,7 @@ class McapScan:
                     pos = end
                     if t is not None:
                         self.message_count += 1
-                        yield new(M, (t[0], t[1], seq, lt, pt, buf[body + _MSG_FIXED : end]))
+                        yield new(M, (t[0], t[1], seq, lt, pt, buf[body + MSG_FIXED : end]))
                 elif op == OP_CHUNK:
                     rec_off = base + pos
                     data = self._chunk_records(buf, body, end, rec_off)
@@ -1116,38 +865,12 @@ class McapScan:
                     if data:
                         yield from self._chunk_messages(data, rec_off, False)
                 elif op == OP_FOOTER:
-                    rec_off = base + pos
-                    try:
-                        self.footer = _parse_footer(_Cur(buf, body, end))
-                    except _Malformed:
-                        self._problem(f"malformed Footer record at byte {rec_off}")
-                    if self.footer and self.footer["summary_start"]:
-                        self.has_summary = True
-                    pos = end
-                    if n - pos < len(MAGIC):
-                        buf = buf[pos:] + self._read(len(MAGIC) - (n - pos))
-                        base += pos
-                        pos = 0
-                    tail = buf[pos : pos + len(MAGIC)]
-                    consumed = base + pos + len(tail)
-                    if tail != MAGIC:
-                        if MAGIC.startswith(tail):
-                            self._set_truncated(base + pos, "cut inside the closing magic")
-                        else:
-                            self._problem(f"bad closing magic at byte {base + pos}")
+                    consumed = self._footer(buf, base, pos, end)
                     return
                 else:
-                    if op not in _OP_NAMES:  # opcode 0 padding, unknown records: bounded
-                        junk += 1
-                        if junk > MAX_OTHER_RECORDS:
-                            consumed = base + pos
-                            self._problem(
-                                f"more than {MAX_OTHER_RECORDS:,} records of no known kind "
-                                f"(zero-length padding?) by byte {base + pos}; treating the "
-                                "rest of the file as damaged"
-                            )
-                            self._set_truncated(base + pos, "a flood of unknown records")
-                            return
+                    if op not in OP_NAMES and self._junk_flood(base + pos):
+                        consumed = base + pos
+                        return
                     self._top_record(buf, op, body, end, base + pos)
                     pos = end
                 consumed = base + pos
@@ -1157,14 +880,77 @@ class McapScan:
         finally:
             self._finish(consumed)
 
+    def _load_record(
+        self, buf: bytes, base: int, pos: int, op: int, ln: int
+    ) -> tuple[bytes, int, int]:
+        """A record ``buf[pos:]`` that runs past the buffer: read the rest of it (and read
+        ahead), or skip it when it is big and not needed. Returns the new buffer (the
+        record at its start), its file offset and what happened (``_LOADED``, ...)."""
+        rec_off = base + pos
+        n = len(buf)
+        end = pos + 9 + ln
+        name = OP_NAMES.get(op, f"opcode {op:#04x}")
+        if ln > self._max_record:
+            self._problem(
+                f"record at byte {rec_off} claims {ln} bytes; treating the rest "
+                "of the file as damaged"
+            )
+            self._set_truncated(rec_off, "a record with an impossible length")
+            return buf, base, _STOP
+        if ln > _SKIP_THRESHOLD and op not in _NEEDED:
+            # a big record we do not need (attachment, unknown): skip it
+            missing = end - n
+            if self._skip(missing) < missing:
+                self._set_truncated(rec_off, f"cut inside a {name} record")
+                return buf, base, _STOP
+            if op == OP_ATTACHMENT:
+                self.attachment_count += 1
+            elif op == OP_METADATA:
+                self.metadata_count += 1
+            return b"", rec_off + 9 + ln, _SKIPPED
+        # load the whole record (and keep reading ahead)
+        buf = buf[pos:] + self._read(max(end - n, _BLOCK))
+        if 9 + ln > len(buf):
+            self._set_truncated(rec_off, f"cut inside a {name} record")
+            return buf, rec_off, _CUT_CHUNK if op == OP_CHUNK and not self._in_summary else _STOP
+        return buf, rec_off, _LOADED
 
-def _payloads(buf: np.ndarray, data: bytes, start: np.ndarray, end: np.ndarray):
-    """The payloads ``data[start[i]:end[i]]``: one (n, size) array if their sizes are
-    equal (a gather, no object per message), else a list of bytes."""
-    size = end - start
-    if (size == size[0]).all():
-        return buf[start[:, None] + np.arange(int(size[0]))]
-    return [data[a:b] for a, b in zip(start.tolist(), end.tolist(), strict=True)]
+    def _footer(self, buf: bytes, base: int, pos: int, end: int) -> int:
+        """The Footer record ``buf[pos:end]`` and the closing magic after it; returns the
+        bytes consumed."""
+        rec_off = base + pos
+        try:
+            self.footer = parse_footer(Cursor(buf, pos + 9, end))
+        except Malformed:
+            self._problem(f"malformed Footer record at byte {rec_off}")
+        if self.footer and self.footer["summary_start"]:
+            self.has_summary = True
+        pos = end
+        n = len(buf)
+        if n - pos < len(MAGIC):
+            buf = buf[pos:] + self._read(len(MAGIC) - (n - pos))
+            base += pos
+            pos = 0
+        tail = buf[pos : pos + len(MAGIC)]
+        if tail != MAGIC:
+            if MAGIC.startswith(tail):
+                self._set_truncated(base + pos, "cut inside the closing magic")
+            else:
+                self._problem(f"bad closing magic at byte {base + pos}")
+        return base + pos + len(tail)
+
+    def _junk_flood(self, at: int) -> bool:
+        """Count a top-level record of no known kind (opcode 0 padding, unknown records);
+        True when there have been too many (the rest of the file is given up)."""
+        self._junk += 1
+        if self._junk <= MAX_OTHER_RECORDS:
+            return False
+        self._problem(
+            f"more than {MAX_OTHER_RECORDS:,} records of no known kind (zero-length "
+            f"padding?) by byte {at}; treating the rest of the file as damaged"
+        )
+        self._set_truncated(at, "a flood of unknown records")
+        return True
 
 
 def scan_mcap(

@@ -16,7 +16,7 @@ from typing import Any
 from ruamel.yaml import YAML
 
 from imupipe.errors import ParamError
-from imupipe.formats.mcap_read import Channel, McapError, McapScan
+from imupipe.formats.mcap_read import McapChannel, McapError, McapScan
 from imupipe.formats.rosbag_io import bag_topics, iter_messages
 from imupipe.logs import streams as ls
 
@@ -140,7 +140,7 @@ class _McapInventory:
         seen: dict[int, ls.LogTopic | None] = {}
         try:
             for n, m in enumerate(scan, start=1):
-                ch: Channel = m[0]
+                ch: McapChannel = m[0]
                 counted[ch.topic] = counted.get(ch.topic, 0) + 1
                 t = seen[id(ch)] if id(ch) in seen else self._peek_target(ch, m[1], seen)
                 if t is not None and len(t.sample) < ls.PEEK_MESSAGES:
@@ -156,7 +156,7 @@ class _McapInventory:
             scan.close()
 
     def _peek_target(
-        self, ch: Channel, schema: Any, seen: dict[int, ls.LogTopic | None]
+        self, ch: McapChannel, schema: Any, seen: dict[int, ls.LogTopic | None]
     ) -> ls.LogTopic | None:
         """The topic whose first messages of channel ``ch`` are worth a peek, or None."""
         if ch.id not in self.by_channel:

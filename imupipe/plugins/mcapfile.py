@@ -15,7 +15,7 @@ from pydantic import Field as ParamField
 
 from imupipe._jit import auto_backend
 from imupipe.formats import transforms as tf
-from imupipe.formats.mcap_read import Channel, McapScan, MessageBlock
+from imupipe.formats.mcap_read import McapChannel, McapScan, MessageBlock
 from imupipe.formats.mcap_write import McapLogWriter
 from imupipe.hookspecs import hookimpl
 from imupipe.logs import streams as ls
@@ -59,11 +59,11 @@ class McapSource(LogSource):
         # A long log is read chunk by chunk as arrays (MessageBlock runs, found by a numba
         # kernel); a short one message by message, without starting numba.
         blocks = auto_backend(expected=self.total_hint()) == "numba"
-        self._scan = scan = McapScan(self.path, topics=plan.topic_names(), blocks=blocks)
+        self._scan = scan = McapScan(self.path, topics=plan.topic_names())
         wanted = {t.topic: (t.msgtype, t.ros_version) for t in plan.topics}
         feeds: dict[int, tuple[Any, Any] | None] = {}
 
-        def feed_for(ch: Channel, sch: Any) -> tuple[Any, Any] | None:
+        def feed_for(ch: McapChannel, sch: Any) -> tuple[Any, Any] | None:
             """The merger's appenders for a channel, or None if it is not read."""
             key = id(ch)
             if key not in feeds:
@@ -90,7 +90,7 @@ class McapSource(LogSource):
             last = None
             feed = None
             k = 0
-            for m in scan:
+            for m in scan.iter_blocks() if blocks else scan:
                 if type(m) is MessageBlock:
                     if feed_for(m.channel, m.schema) is None:
                         continue

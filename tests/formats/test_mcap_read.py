@@ -17,6 +17,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 from imupipe.formats.mcap_read import (
     MAGIC,
     McapError,
+    McapMessage,
     McapScan,
     McapWarning,
     MessageBlock,
@@ -525,8 +526,8 @@ def _flat(scan) -> list[tuple]:
 def _both_ways(data: bytes, **kw) -> None:
     one = scan_mcap(io.BytesIO(data), **kw)
     msgs = _flat(one)
-    blk = McapScan(io.BytesIO(data), warn=False, blocks=True, **kw)
-    blocks = _flat(blk)
+    blk = McapScan(io.BytesIO(data), warn=False, **kw)
+    blocks = _flat(blk.iter_blocks())
     assert blocks == msgs
     assert (blk.message_count, blk.truncated, blk.truncated_at) == (
         one.message_count, one.truncated, one.truncated_at,
@@ -551,3 +552,17 @@ def test_blocks_on_damaged_and_cut_files():
     for cut in range(0, len(data), 97):  # cut anywhere, inside chunks too
         _both_ways(data[:cut])
     _both_ways(data, topics=["/nothing"])
+
+
+def test_iterating_gives_messages_and_iter_blocks_gives_blocks():
+    """``for m in scan`` is typed as messages and yields only messages; blocks come from
+    iter_blocks(), and one scan cannot be read both ways."""
+    data, _ = _write_mcap(300, compression=CompressionType.ZSTD, chunk_size=4096)
+    kinds = {type(m) for m in McapScan(io.BytesIO(data))}
+    assert kinds == {McapMessage}
+    blk = McapScan(io.BytesIO(data))
+    first = next(iter(blk.iter_blocks()))
+    assert isinstance(first, MessageBlock)
+    with pytest.raises(RuntimeError, match="either by message or by block"):
+        next(blk)
+    blk.close()
