@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from imupipe._jit import jit_kernel, numba_started
+
 __all__ = [
     "ENU_TO_NWU",
     "dcm_nwu_from_quat_enu",
@@ -22,6 +24,10 @@ __all__ = [
 #: NWU coordinates from ENU coordinates (``v_nwu = ENU_TO_NWU · v_enu``): north = y_enu,
 #: west = −x_enu, up = z_enu. imupipe's DCM is NWU; ROS (REP-103) and BROAD are ENU.
 ENU_TO_NWU = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+# column i of ENU_TO_NWU has one non-zero, ±1, in row k: (k, sign) per column
+_ENU_TO_NWU_PERM = tuple(
+    (int(np.flatnonzero(c)[0]), float(c[np.flatnonzero(c)[0]])) for c in ENU_TO_NWU.T
+)
 
 
 def quat_mul(q1, q2) -> np.ndarray:
@@ -74,10 +80,14 @@ def quat_from_rotmat(r) -> np.ndarray:
     ok = np.isfinite(m.reshape(n, 9)).all(axis=1)
     a = m[ok]
     out = np.empty((len(a), 4))
-    r00, r11, r22 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
-    case = np.argmax(np.stack([r00 + r11 + r22, r00, r11, r22], axis=1), axis=1)
+    if numba_started() and len(a):  # numba runs anyway: the cases row by row, same maths
+        jit_kernel(_shepperd_rows)(np.ascontiguousarray(a), out)
+        case = np.empty(0, np.int64)
+    else:
+        r00, r11, r22 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
+        case = np.argmax(np.stack([r00 + r11 + r22, r00, r11, r22], axis=1), axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        for c in range(4):
+        for c in range(4 if len(case) else 0):
             sel = case == c
             if not sel.any():
                 continue
@@ -105,11 +115,57 @@ def quat_from_rotmat(r) -> np.ndarray:
     return q.reshape(*shape, 4)
 
 
+def _shepperd_rows(a, out):  # pragma: no cover - numba
+    """:func:`quat_from_rotmat`'s four cases, row by row (before the normalisation):
+    the same operations in the same order as the array version, so the same bits."""
+    for i in range(a.shape[0]):
+        r00, r11, r22 = a[i, 0, 0], a[i, 1, 1], a[i, 2, 2]
+        c, best = 0, r00 + r11 + r22  # np.argmax: the first of equal maxima
+        if r00 > best:
+            c, best = 1, r00
+        if r11 > best:
+            c, best = 2, r11
+        if r22 > best:
+            c = 3
+        if c == 0:
+            t = np.sqrt(1.0 + a[i, 0, 0] + a[i, 1, 1] + a[i, 2, 2]) * 2.0
+            out[i, 0] = 0.25 * t
+            out[i, 1] = (a[i, 2, 1] - a[i, 1, 2]) / t
+            out[i, 2] = (a[i, 0, 2] - a[i, 2, 0]) / t
+            out[i, 3] = (a[i, 1, 0] - a[i, 0, 1]) / t
+        elif c == 1:
+            t = np.sqrt(1.0 + a[i, 0, 0] - a[i, 1, 1] - a[i, 2, 2]) * 2.0
+            out[i, 0] = (a[i, 2, 1] - a[i, 1, 2]) / t
+            out[i, 1] = 0.25 * t
+            out[i, 2] = (a[i, 0, 1] + a[i, 1, 0]) / t
+            out[i, 3] = (a[i, 0, 2] + a[i, 2, 0]) / t
+        elif c == 2:
+            t = np.sqrt(1.0 - a[i, 0, 0] + a[i, 1, 1] - a[i, 2, 2]) * 2.0
+            out[i, 0] = (a[i, 0, 2] - a[i, 2, 0]) / t
+            out[i, 1] = (a[i, 0, 1] + a[i, 1, 0]) / t
+            out[i, 2] = 0.25 * t
+            out[i, 3] = (a[i, 1, 2] + a[i, 2, 1]) / t
+        else:
+            t = np.sqrt(1.0 - a[i, 0, 0] - a[i, 1, 1] + a[i, 2, 2]) * 2.0
+            out[i, 0] = (a[i, 1, 0] - a[i, 0, 1]) / t
+            out[i, 1] = (a[i, 0, 2] + a[i, 2, 0]) / t
+            out[i, 2] = (a[i, 1, 2] + a[i, 2, 1]) / t
+            out[i, 3] = 0.25 * t
+
+
 def quat_enu_from_dcm_nwu(dcm) -> np.ndarray:
     """imupipe DCMs ``(..., 3, 3)`` (``v_body = DCM · v_nwu``) → quaternions (scalar
     first) of the body relative to ENU (``v_enu = q ⊗ v_body ⊗ q*``, as ROS and BROAD
     have them): ``R(q) = ENU_TO_NWUᵀ · DCMᵀ``. Non-finite rows give NaN."""
     d = np.asarray(dcm, dtype=np.float64)
+    if d.size and (d != 0).all():
+        # ENU_TO_NWU is a signed permutation, so every element of the product is one
+        # element of DCM, negated or not, plus zeros: exactly what the matmul gives
+        # (the sign of a zero could differ, hence only without zeros), at a copy's cost
+        r = np.empty_like(d)
+        for i, (k, sign) in enumerate(_ENU_TO_NWU_PERM):
+            r[..., i, :] = d[..., :, k] if sign > 0 else -d[..., :, k]
+        return quat_from_rotmat(r)
     return quat_from_rotmat(ENU_TO_NWU.T @ np.swapaxes(d, -1, -2))
 
 

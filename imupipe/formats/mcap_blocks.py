@@ -95,6 +95,14 @@ def payloads(recs: ChunkRecords, data: bytes, a: int, b: int) -> np.ndarray | li
     start = recs.body[a:b] + MSG_FIXED
     end = recs.end[a:b]
     size = end - start
-    if (size == size[0]).all():
-        return recs.buf[start[:, None] + np.arange(int(size[0]))]
-    return [data[x:y] for x, y in zip(start.tolist(), end.tolist(), strict=True)]
+    if not (size == size[0]).all():
+        return [data[x:y] for x, y in zip(start.tolist(), end.tolist(), strict=True)]
+    n, width = b - a, int(size[0])
+    step = np.diff(start)
+    if n > 1 and (step == step[0]).all() and step[0] > 0:
+        # evenly spaced records (the usual chunk of one channel): one strided copy
+        view = np.lib.stride_tricks.as_strided(
+            recs.buf[int(start[0]) :], (n, width), (int(step[0]), 1), writeable=False
+        )
+        return np.ascontiguousarray(view)
+    return recs.buf[start[:, None] + np.arange(width)]

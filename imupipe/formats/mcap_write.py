@@ -504,12 +504,13 @@ class McapLogWriter:
         self.open()
         snapshot = self._snapshot()
         try:
-            recs = []
-            for cid, log, pub, payloads in prepared:
-                recs.append(self._records(cid, self._channel_seq[cid], log, pub, payloads))
-            if self._same_rows(prepared, recs):
-                self._add_rows(prepared, recs)
+            mats = [rc.as_payload_matrix(p[3]) for p in prepared]
+            if self._same_rows(prepared, mats):
+                self._add_rows(prepared, mats)
             else:
+                recs = []
+                for cid, log, pub, payloads in prepared:
+                    recs.append(self._records(cid, self._channel_seq[cid], log, pub, payloads))
                 self._add_interleaved(prepared, recs)
             for cid, log, _pub, _p in prepared:
                 self._channel_seq[cid] = (self._channel_seq[cid] + len(log)) & 0xFFFFFFFF
@@ -595,24 +596,41 @@ class McapLogWriter:
         return out
 
     @staticmethod
-    def _same_rows(prepared: list, recs: list) -> bool:
-        """All channels fixed-size with the same log times (a sink's topics of the same
-        rows): log-time order is then row by row, channel after channel."""
-        if not all(isinstance(r, np.ndarray) for r in recs):
-            return False
+    def _same_rows(prepared: list, mats: list) -> bool:
+        """All channels fixed-size with the same, sorted log times (a sink's topics of
+        the same rows): log-time order is then row by row, channel after channel."""
         first = prepared[0][1]
-        return all(p[1] is first or np.array_equal(p[1], first) for p in prepared[1:])
+        return (
+            all(m is not None and m.shape[0] == len(first) for m in mats)
+            and all(p[1] is first or np.array_equal(p[1], first) for p in prepared[1:])
+            and _sorted_times(first)
+        )
 
-    def _add_rows(self, prepared: list, recs: list) -> None:
+    def _row_records(self, prepared: list, mats: list) -> tuple[np.ndarray, list[int]]:
+        """The message records of every channel side by side, one row per time, written
+        in place into one (n, width) matrix; and each channel's column."""
+        widths = [_MSG_HEADER + m.shape[1] for m in mats]
+        mat = np.empty((len(prepared[0][1]), sum(widths)), np.uint8)
+        cols = np.cumsum([0, *widths[:-1]]).tolist()
+        head = np.empty(len(prepared[0][1]), _record_dtype(0))
+        for (cid, log, pub, _p), m, c, w in zip(prepared, mats, cols, widths, strict=True):
+            head["op"] = Opcode.MESSAGE
+            head["len"] = w - 9
+            head["channel"] = cid
+            seq = np.arange(len(log), dtype=np.int64) + self._channel_seq[cid]
+            head["seq"] = seq & 0xFFFFFFFF
+            head["log"] = log
+            head["pub"] = pub
+            # 2-D byte copies (a memcpy per row), not field by field into wide rows
+            mat[:, c : c + _MSG_HEADER] = head.view(np.uint8).reshape(-1, _MSG_HEADER)
+            mat[:, c + _MSG_HEADER : c + w] = m
+        return mat, cols
+
+    def _add_rows(self, prepared: list, mats: list) -> None:
         """The fast case of :meth:`_add_interleaved`: the records side by side, one row
         per time (what a stable sort by log time gives), cut into chunks by rows."""
-        log = prepared[0][1]
-        if not _sorted_times(log):
-            self._add_interleaved(prepared, recs)
-            return
-        mat = np.hstack(recs)
+        mat, col = self._row_records(prepared, mats)
         width = mat.shape[1]
-        col = np.cumsum([0] + [r.shape[1] for r in recs[:-1]])
         n = mat.shape[0]
         start = 0
         while start < n:
@@ -621,9 +639,10 @@ class McapLogWriter:
             rows = np.arange(stop - start, dtype=np.uint64) * np.uint64(width)
             entries = [
                 (cid, p_log[start:stop], rows + np.uint64(c))
-                for (cid, p_log, _pub, _p), c in zip(prepared, col.tolist(), strict=True)
+                for (cid, p_log, _pub, _p), c in zip(prepared, col, strict=True)
             ]
-            self._add_records(mat[start:stop].tobytes(), entries)
+            # a view, not a copy: ``mat`` is this call's own and never written again
+            self._add_records(memoryview(mat[start:stop]).cast("B"), entries)
             start = stop
             if self._pending >= self.chunk_size:
                 self._finish_chunk()
@@ -701,7 +720,9 @@ class McapLogWriter:
     def _add_block(self, cid: int, block: bytes, log: np.ndarray, offsets: np.ndarray) -> None:
         self._add_records(block, [(cid, log, offsets)])
 
-    def _add_records(self, block: bytes, entries: list[tuple[int, np.ndarray, np.ndarray]]) -> None:
+    def _add_records(
+        self, block: bytes | memoryview, entries: list[tuple[int, np.ndarray, np.ndarray]]
+    ) -> None:
         """Append ``block`` (message records) to the pending chunk; ``entries`` holds
         each channel's log times and record offsets within the block."""
         lo = min(int(log.min()) for _c, log, _o in entries)

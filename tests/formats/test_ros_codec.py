@@ -429,3 +429,31 @@ def test_register_types_idempotent():
     msgs.register_types(store)
     msgs.register_types(store)
     assert rc.RAW in store.fielddefs and rc.ATT in store.fielddefs
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered in matmul")
+def test_orientation_is_bit_identical_on_every_path(monkeypatch):
+    """The Imu orientation written to MCAP: the permutation shortcut for ENU_TO_NWUᵀ·DCMᵀ
+    and the numba Shepperd cases give the very bits of the plain numpy code (matmul,
+    array cases), zeros, ties, half turns and non-finite rows included."""
+    from imupipe import _jit
+    from imupipe.algorithm import quaternion as qm
+
+    rng = np.random.default_rng(7)
+    d = np.swapaxes(qm.ENU_TO_NWU @ qm.rotmat_from_quat(rng.normal(size=(20_000, 4))), -1, -2)
+    special = np.array([np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]),
+                        np.diag([-1.0, -1, 1]), np.full((3, 3), np.nan)])  # fmt: skip
+    d[:5] = special
+    d[5, 1, 2] = np.inf
+    d[6:2000] = np.round(d[6:2000], 1)  # exact zeros and equal diagonals
+    with np.errstate(invalid="ignore"):
+        plain = qm.quat_from_rotmat(qm.ENU_TO_NWU.T @ np.swapaxes(d, -1, -2))
+    monkeypatch.setattr(qm, "numba_started", lambda: False)
+    for part in (d[6:], d[2000:], d):  # without zeros (the shortcut), and with
+        got = qm.quat_enu_from_dcm_nwu(part)
+        assert got.tobytes() == plain[len(d) - len(part) :].tobytes()
+    if _jit.numba_available():
+        monkeypatch.setattr(qm, "numba_started", lambda: True)
+        for part in (d[2000:], d):
+            got = qm.quat_enu_from_dcm_nwu(part)
+            assert got.tobytes() == plain[len(d) - len(part) :].tobytes()
