@@ -23,6 +23,7 @@ ratios, not the absolute rates. Method and caveats: bench/README.md.
 from __future__ import annotations
 
 import argparse
+import filecmp
 import json
 import math
 import os
@@ -131,9 +132,9 @@ def physical(n: int, seed: int = 1) -> dict[str, np.ndarray]:
 EXAMPLE = REPO / "examples" / "thesis_to_csv.yaml"
 
 
-def thesis_graph(folder: Path, fmt: str, src: Path, dst: Path) -> Path:
+def thesis_graph(folder: Path, fmt: str, src: Path, dst: Path, **sink: object) -> Path:
     """examples/thesis_to_csv.yaml itself, with a ``fmt`` (csv or mcap) source and sink
-    on ``src`` and ``dst``."""
+    on ``src`` and ``dst`` (and more ``sink`` parameters)."""
     from ruamel.yaml import YAML
 
     yaml = YAML(typ="safe")  # no comments: they would describe the CSV example
@@ -141,7 +142,8 @@ def thesis_graph(folder: Path, fmt: str, src: Path, dst: Path) -> Path:
     graph["sources"]["imu"] = {"plugin": fmt, "path": str(src)}
     graph["sinks"]["out"]["plugin"] = fmt
     graph["sinks"]["out"]["path"] = str(dst)
-    g = folder / f"thesis-{fmt}-{src.stem}.yaml"
+    graph["sinks"]["out"].update(sink)
+    g = folder / f"thesis-{fmt}-{src.stem}{'-' + dst.stem if sink else ''}.yaml"
     with g.open("w", encoding="utf-8") as f:
         yaml.dump(graph, f)
     return g
@@ -279,8 +281,44 @@ def w_jit_cold() -> dict:
     return {"samples": 0, "seconds": t2 - t0, "import_s": t1 - t0, "compile_s": t2 - t1}
 
 
+def w_mcap_plain(src: str, n: int, dst: str) -> dict:
+    """rosbags + mcap writing the messages of the first ``n`` samples of imupipe's MCAP
+    output (``src``): ``serialize_cdr`` and ``Writer.add_message`` per message, zstd
+    chunks. The messages are deserialized beforehand, untimed: only the writing is
+    measured (the baseline of issue #17's MCAP -> MCAP goal)."""
+    from mcap.writer import CompressionType, Writer
+
+    from imupipe.formats.mcap_read import McapScan
+    from imupipe.formats.msgs import typestore
+
+    store = typestore(2)
+    msgs, channels, primary = [], {}, None
+    for m in McapScan(src):
+        if primary is None:
+            primary = m.channel.id
+        if m.channel.id == primary and len(msgs) >= 2 * n:
+            break
+        channels.setdefault(m.channel.id, (m.channel, m.schema))
+        msgs.append((m.channel.id, m.log_time, m.publish_time, m.schema.name,
+                     store.deserialize_cdr(m.data, m.schema.name)))  # fmt: skip
+    samples = sum(1 for c, *_ in msgs if c == primary)
+    t0 = time.perf_counter()
+    with open(dst, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start("ros2", "bench")
+        ids = {}
+        for cid, (ch, sch) in channels.items():
+            sid = w.register_schema(sch.name, sch.encoding, sch.data)
+            ids[cid] = w.register_channel(ch.topic, ch.message_encoding, sid)
+        for seq, (cid, log, pub, name, msg) in enumerate(msgs):
+            w.add_message(ids[cid], log, bytes(store.serialize_cdr(msg, name)), pub, seq)
+        w.finish()
+    return {"samples": samples, "seconds": time.perf_counter() - t0}
+
+
 WORKERS = {
     "graph": w_graph,
+    "mcap_plain": w_mcap_plain,
     "kernel": w_kernel,
     "baseline": w_baseline,
     "imufusion": w_imufusion,
@@ -425,6 +463,7 @@ def main(argv: list[str] | None = None) -> int:
         sizes = [200_000] if args.quick else [1_000_000, 10_000_000]
     sub_base = 20_000 if args.quick else 100_000
     sub_madgwick = 5_000 if args.quick else 20_000
+    sub_mcap = 10_000 if args.quick else 50_000  # rosbags + mcap baseline (samples)
     n_kernel = 1_000_000
     sub_py_kernel = 50_000 if args.quick else 200_000
     n_fusion = 200_000 if args.quick else 1_000_000
@@ -513,6 +552,23 @@ def main(argv: list[str] | None = None) -> int:
                 stamp.write_text(str(n))
             dst = out / f"orientation-{n}.mcap"
             results[f"mcap_{n}"] = b.run("graph", graph=str(thesis_graph(out, "mcap", src, dst)))
+            if n == min(sizes) and dst.exists():  # the same messages, rosbags + mcap
+                results["mcap_plain"] = b.run("mcap_plain", src=str(dst), n=min(n, sub_mcap),
+                                              dst=str(out / "plain.mcap"))  # fmt: skip
+                (out / "plain.mcap").unlink(missing_ok=True)
+            if args.compare_to:  # byte-identical output? (no timed flush: same chunks)
+                old = {"PYTHONPATH": str(args.compare_to.resolve())}
+                same = []
+                for tag, env in (("new", None), ("old", old)):
+                    o = out / f"orientation-{n}.{tag}.mcap"
+                    g = thesis_graph(out, "mcap", src, o, flush_interval=None)
+                    results[f"{tag}_mcap_{n}"] = b.run("graph", env=env, graph=str(g))
+                    same.append(o)
+                same_bytes = "yes" if filecmp.cmp(*same, shallow=False) else "NO"
+                notes.append(f"MCAP -> MCAP output at {n:,} samples byte-identical to "
+                             f"{args.compare_to.name}'s: {same_bytes}")  # fmt: skip
+                for o in same:
+                    o.unlink(missing_ok=True)
             dst.unlink(missing_ok=True)
 
     # -- start-up
@@ -559,7 +615,9 @@ def main(argv: list[str] | None = None) -> int:
     for n in sizes:
         r = results.get(f"mcap_{n}")
         if mcap:
-            add("thesis graph MCAP -> MCAP", r, f"{fmt_ratio(rate(r), base)} per-sample Python")
+            plain = rate(results.get("mcap_plain"))
+            add("thesis graph MCAP -> MCAP", r, f"{fmt_ratio(rate(r), base)} per-sample Python, "
+                f"{fmt_ratio(rate(r), plain)} rosbags + mcap")  # fmt: skip
         else:
             rows.append(("thesis graph MCAP -> MCAP", f"{n:,}", "n/a (no mcap plugin)", *[""] * 4))
     for n in sizes:
@@ -572,6 +630,8 @@ def main(argv: list[str] | None = None) -> int:
     add("baseline: per-sample pure Python CSV -> CSV", results["baseline"], "1.0x")
     add("baseline: imufusion Ahrs.update loop", results["imufusion"], "")
     add("baseline: ahrs Madgwick updateMARG loop", results["madgwick"], "")
+    if mcap:
+        add("baseline: rosbags + mcap writing MCAP", results.get("mcap_plain"), "")
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     print()
     for k, row in enumerate(rows):
