@@ -6,9 +6,12 @@ to the same float64 (Python's ``repr``). On long streams one numba kernel
 sink runs it on its writer thread (:class:`RowBlock`); short streams, which never start
 numba, use orjson in bulk, patched row by row where ``repr`` would differ (exponents,
 non-finite values, missing cells). Reading takes the file in blocks of whole lines
-(:func:`iter_blocks`) and parses each block at once, with no Python object per line:
-integer-only CSV (raw recordings) with a numba kernel on long files, anything else with
-numpy's C parser; a block that either refuses goes to a careful per-line parser, which
+(:func:`iter_blocks`) and parses each block at once, with no Python object per line: on
+long files with a numba kernel (integer-only CSV, i.e. raw recordings, with
+:func:`_parse_int_rows`; float, mixed and foreign CSVs with
+:mod:`imupipe.formats.csv_float`, each value exactly ``float()`` of its text), on short
+files (which never start numba) with numpy's C parser; a block that a kernel refuses
+goes to numpy's parser, and a block that refuses both to a careful per-line parser, which
 also locates bad rows. Every way gives the same bytes and arrays.
 """
 
@@ -183,15 +186,22 @@ class ChunkParser:
     ) -> Iterator[tuple[list[np.ndarray], np.ndarray | None, int, np.ndarray | None]]:
         """Parse whole lines (``data``, UTF-8, ``lines`` of them, from
         :func:`iter_blocks`): yields ``(columns, presence mask or None, line number of the
-        first row, the (rows, width) table the columns are views of, or None)``, usually
-        once for the whole block, with no Python object per line.
-        ``compiled``: parse an integer-only CSV with the numba kernel (else numpy's C
-        reader). A block with blank lines, empty cells or anything odd is parsed line by
-        line as before (:meth:`parse`), which also names the file and line of a bad cell."""
+        first row, the (rows, width) table the columns of its dtype are views of, or
+        None)``, usually once for the whole block, with no Python object per line.
+        ``compiled``: parse with a numba kernel (else numpy's C reader): integer-only CSV
+        with :func:`_parse_int_rows`, any other with :mod:`~imupipe.formats.csv_float`
+        (empty cells included). A block with blank lines, empty cells (numpy) or anything
+        odd is parsed line by line as before (:meth:`parse`), which also names the file
+        and line of a bad cell."""
         if not data.strip():
             return  # only blank lines (at C speed: a file of newlines must not take minutes)
         if lines is None:
             lines = data.count(b"\n")
+        if compiled and lines and not self.all_int and self._compiled_ok:
+            parsed = self._parse_compiled(data, lines)
+            if parsed is not None:
+                yield (*parsed[:2], first_line, parsed[2])
+                return
         if compiled and lines and self.all_int and len(self.delimiter) == 1:
             from imupipe._jit import jit_kernel
 
@@ -221,6 +231,64 @@ class ChunkParser:
         for chunk, first, _ in iter_line_chunks(text, 1 << 16, first_line):
             cols, present = self.parse(chunk, first)
             yield cols, present, first, None
+
+    @property
+    def _compiled_ok(self) -> bool:
+        """Can :mod:`~imupipe.formats.csv_float`'s kernel read these columns? (one
+        delimiter byte that is not a space; int64, float64 or time-text columns)"""
+        return (
+            len(self.delimiter) == 1
+            and self.delimiter not in ' \t\r\n"0123456789+-.eE'
+            and ord(self.delimiter) < 128
+            and all(d in (INT, FLOAT, TIME_TEXT) for d in self.dtypes)
+        )
+
+    def _parse_compiled(
+        self, data: bytes, lines: int
+    ) -> tuple[list[np.ndarray], np.ndarray | None, np.ndarray] | None:
+        """``data``'s lines by the compiled float kernel: (columns, presence mask or None,
+        the float64 (rows, width) table the float columns are views of), or None where the
+        kernel refuses the block (the caller parses it as before)."""
+        from imupipe._jit import jit_kernel
+        from imupipe.formats import csv_float as k
+
+        kinds = np.array(
+            [k.KIND_INT if d == INT else k.KIND_FLOAT if d == FLOAT else k.KIND_TEXT
+             for d in self.dtypes], np.int64,
+        )  # fmt: skip
+        slot = np.zeros(len(kinds), np.int64)  # a column's index among its kind's
+        for kind in (k.KIND_INT, k.KIND_TEXT):
+            slot[kinds == kind] = np.arange(np.count_nonzero(kinds == kind))
+        n_int = int(np.count_nonzero(kinds == k.KIND_INT))
+        n_text = int(np.count_nonzero(kinds == k.KIND_TEXT))
+        floats = np.empty((lines, self.width), np.float64)
+        ints = np.empty((lines, n_int), np.int64)
+        texts = np.zeros((lines if n_text else 0, n_text, k.TEXT_CHARS), np.uint32)
+        present = np.ones((lines, self.width), np.uint8)
+        hard = np.empty((max(64, lines // 16), 4), np.int64)
+        counts = np.zeros(2, np.int64)
+        buf = np.frombuffer(data, np.uint8)
+        args = (buf, kinds, slot, ord(self.delimiter), floats, floats.view(np.uint64), ints)
+        got = jit_kernel(k.parse_rows)(*args, texts, present, hard, counts)
+        if got == -2:  # more hard cells than ``hard`` holds (a file of subnormals?)
+            hard = np.empty((lines * self.width, 4), np.int64)
+            present[:] = 1
+            got = jit_kernel(k.parse_rows)(*args, texts, present, hard, counts)
+        if got != lines:
+            return None
+        for row, col, start, end in hard[: counts[0]].tolist():
+            # the cells the kernel leaves to float() (long mantissas, subnormals, ...)
+            floats[row, col] = float(data[start:end].decode("ascii"))
+        cols: list[np.ndarray] = []
+        for j, kind in enumerate(kinds.tolist()):
+            if kind == k.KIND_FLOAT:
+                cols.append(floats[:, j])
+            elif kind == k.KIND_INT:
+                cols.append(ints[:, slot[j]])
+            else:
+                cols.append(texts[:, slot[j]].view(TIME_TEXT)[:, 0])
+        mask = present.view(bool) if counts[1] else None
+        return cols, mask, floats
 
     def parse(
         self, lines: list[str], first_line: int
