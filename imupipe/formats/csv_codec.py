@@ -193,7 +193,7 @@ class ChunkParser:
         (empty cells included). A block with blank lines, empty cells (numpy) or anything
         odd is parsed line by line as before (:meth:`parse`), which also names the file
         and line of a bad cell."""
-        if not data.strip():
+        if not data or data.isspace():
             return  # only blank lines (at C speed: a file of newlines must not take minutes)
         if lines is None:
             lines = data.count(b"\n")
@@ -354,19 +354,22 @@ def iter_blocks(handle, first_line: int, block_bytes: int = BLOCK_BYTES, name: s
         chunk = handle.read(block_bytes)
         if not chunk:
             break
-        data = rest + chunk if rest else chunk
-        cut = data.rfind(b"\n") + 1
+        cut = chunk.rfind(b"\n") + 1
         if cut == 0:
-            rest = data
+            rest += chunk
             if len(rest) > MAX_LINE:
                 raise DataError(
                     f"{name or 'the CSV'}:{lineno}: a line longer than {MAX_LINE:,} bytes "
                     "(not a CSV of samples?)"
                 )
             continue
-        rest = data[cut:]
-        block = data[:cut] if cut < len(data) else data
-        lines = int(np.count_nonzero(np.frombuffer(block, np.uint8) == 10))
+        # one copy at most (the block is a megabyte: copies cost as much as parsing)
+        if not rest and cut == len(chunk):
+            block = chunk
+        else:
+            block = b"".join((rest, memoryview(chunk)[:cut]))
+        rest = chunk[cut:]
+        lines = int(np.count_nonzero(np.frombuffer(block, np.uint8) == 10))  # 5x bytes.count
         yield block, lineno, lines, False
         lineno += lines
     if rest:
