@@ -572,6 +572,16 @@ def main(argv: list[str] | None = None) -> int:
     add("baseline: per-sample pure Python CSV -> CSV", results["baseline"], "1.0x")
     add("baseline: imufusion Ahrs.update loop", results["imufusion"], "")
     add("baseline: ahrs Madgwick updateMARG loop", results["madgwick"], "")
+    # -- float CSV reading (issue #17): bench/float_csv.py, whole processes, its
+    # baselines (pyarrow on one thread, numpy's loadtxt) measured here in the same run
+    print("float CSV reading ...", file=sys.stderr)
+    sys.path.insert(0, str(HERE))
+    import float_csv
+
+    results["float_csv"] = fcsv = float_csv.measure(out, 200_000 if args.quick else 1_000_000)
+    for label, r, ratio in float_csv.rows(fcsv):
+        add(label, r, ratio)
+    notes.extend(float_csv.notes(fcsv))
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     print()
     for k, row in enumerate(rows):
