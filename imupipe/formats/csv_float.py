@@ -1,12 +1,14 @@
 """Compiled CSV reading of float columns: each cell's value is exactly Python's
 ``float()`` of its text, parsed straight from the file's bytes by one numba kernel.
 
-Why a hand-written kernel: numpy's C reader (``loadtxt``) took 10.9 s of CPU for 1M rows
-× 21 columns, pyarrow 3.4 s; this kernel reads a BROAD-like file (1M rows × 10 float
-columns, 17-digit ``repr`` text) in about 0.6x pyarrow's single-threaded streaming
-reader's time and 0.1x loadtxt's (``python bench/run.py``, row "float CSV read"; the
-figures are in bench/README.md), in blocks of the reader's usual size, with no new
-dependency.
+Why a hand-written kernel: numpy's C reader (``loadtxt``), which read every float CSV
+before, took 10.9 s of CPU for 1M rows × 21 columns (pyarrow 3.4 s). On a BROAD-like
+file (1M rows, ``t_ns`` and 10 float columns of 17-digit ``repr`` text) the csv source
+now reads in 0.82 s of CPU after the start-up, against 1.03 s for pyarrow's streaming
+reader on one thread and 4.59 s with ``loadtxt`` (``python bench/float_csv.py``, same
+run, loaded 2-core machine; bench/README.md has the whole-process figures); the kernel
+itself is about 0.35 s of it, ~30 ns per cell. No new dependency, the reader's blocks and
+memory bound are kept, and each value is exactly ``float()``'s.
 
 The digits become a double by the Eisel-Lemire algorithm (D. Lemire, "Number parsing at
 a gigabyte per second", Software: Practice and Experience 51(8), 2021; the 128-bit
@@ -14,7 +16,7 @@ powers of five are computed exactly with Python integers at import), after Cling
 exact fast path for short mantissas with small exponents. A cell it cannot decide
 cheaply (more than 19 significant digits where the truncation matters, a subnormal or
 overflowing result, an exponent out of range, or the product's rare ambiguous case) is
-reported back as "hard", and :func:`parse_float_block`'s caller converts that cell with
+reported back as "hard", and the caller (``ChunkParser._parse_compiled``) converts it with
 ``float()`` itself: correctness first, the kernel only decides the easy cases.
 
 Grammar, as ``float()`` takes it (and numpy's reader, where the two agree): an optional
@@ -102,7 +104,6 @@ _HIDDEN = np.uint64(1 << 52)
 _TWO53 = np.uint64(1 << 53)
 _EXP_INF = np.uint64(0x7FF << 52)
 _NAN = np.uint64(0x7FF8 << 48)
-_MAX19 = np.uint64(10**19 - 1)
 
 # what _float_cell found: the bits, a double (Clinger's path), or neither
 OK = 0
