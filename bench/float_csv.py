@@ -170,22 +170,21 @@ def _have(module: str) -> bool:
 def rows(res: dict) -> list[tuple[str, dict | None, str]]:
     """(label, result, ratio) rows for bench/run.py's table: whole-process wall time; the
     ratios (the other reader's time over imupipe's: above 1, imupipe is faster) are those
-    of whole processes (wall, CPU), then of the read after the start-up (wall, CPU)."""
+    of whole processes (wall/CPU), then of the read after the start-up (wall/CPU)."""
     me, pa, lt = res.get("imupipe"), res.get("pyarrow"), res.get("imupipe-loadtxt")
 
     def ratio(other: dict | None, label: str) -> str:
         if not me or not other:
             return f"n/a vs {label}"
         return (
-            f"{other['seconds'] / me['seconds']:.2f}x {label} (CPU "
-            f"{other['cpu_s'] / me['cpu_s']:.2f}x; after start-up "
-            f"{other['read_s'] / me['read_s']:.2f}x, CPU "
-            f"{other['read_cpu_s'] / me['read_cpu_s']:.2f}x)"
+            f"{label} {other['seconds'] / me['seconds']:.2f}x/"
+            f"{other['cpu_s'] / me['cpu_s']:.2f}x, after start-up "
+            f"{other['read_s'] / me['read_s']:.2f}x/{other['read_cpu_s'] / me['read_cpu_s']:.2f}x"
         )
 
     out = [
-        (f"float CSV read, {WIDTH} columns, imupipe", me, f"{ratio(pa, 'pyarrow')}, "
-         f"{ratio(lt, 'loadtxt')}"),
+        (f"float CSV read, {WIDTH} columns, imupipe", me, f"{ratio(pa, 'pyarrow')}; "
+         f"{ratio(lt, 'loadtxt')} (wall/CPU)"),
         ("  baseline: pyarrow open_csv, one thread", pa, ""),
         ("  baseline: imupipe with numpy loadtxt", lt, ""),
     ]  # fmt: skip
