@@ -234,11 +234,13 @@ class ChunkParser:
 
     @property
     def _compiled_ok(self) -> bool:
-        """Can :mod:`~imupipe.formats.csv_float`'s kernel read these columns? (one
-        delimiter byte that is not a space; int64, float64 or time-text columns)"""
+        """Can :mod:`~imupipe.formats.csv_float`'s kernel read these columns? (one ASCII
+        delimiter that is no part of a number and not a space; int64, float64 or
+        time-text columns)"""
         return (
             len(self.delimiter) == 1
-            and self.delimiter not in ' \t\r\n"0123456789+-.eE'
+            and self.delimiter not in ' \t\r\n"+-.'
+            and not self.delimiter.isalnum()  # digits, exponents, nan, inf
             and ord(self.delimiter) < 128
             and all(d in (INT, FLOAT, TIME_TEXT) for d in self.dtypes)
         )
