@@ -325,9 +325,20 @@ HOSTILE = textwrap.dedent(
 
 MEASURE = textwrap.dedent(
     r'''
-    import os, resource, sys
+    import os, sys
+    from pathlib import Path
     from typer.testing import CliRunner
     from imupipe.cli.app import app
+    def peak_mb():
+        # VmHWM, this process's own peak: not ru_maxrss, which after exec starts from
+        # the parent's peak (pytest's, hundreds of MB late in a full run)
+        status = Path("/proc/self/status").read_text().splitlines()
+        return int(next(x for x in status if x.startswith("VmHWM:")).split()[1]) // 1024
+    def reset_peak():
+        try:
+            Path("/proc/self/clear_refs").write_text("5")  # VmHWM := the current RSS
+        except OSError:
+            pass  # then each peak is the peak so far, which bounds it too
     r = CliRunner()
     cases = [["validate", "bomb.yaml"], ["validate", "rec.yaml"],
              ["convert", "header.csv", "o.mcap"], ["convert", "cols.csv", "o.mcap"],
@@ -336,15 +347,17 @@ MEASURE = textwrap.dedent(
              ["convert", "claims2g.mcap", "o.csv"], ["convert", "zeros.mcap", "o.csv"]]
     os.chdir(sys.argv[1])
     for args in cases:
+        reset_peak()
         res = r.invoke(app, args)
         tb = res.exception is not None and not isinstance(res.exception, SystemExit)
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024
+        peak = peak_mb()
         last = (res.output.strip().splitlines() or [""])[-1]
         print(f"{' '.join(args)}\t{res.exit_code}\t{tb}\t{peak}\t{last}", flush=True)
     '''
 )
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
 def test_hostile_inputs_stay_under_300_mb_with_a_clear_error(tmp_path):
     script = tmp_path / "hostile.py"
     script.write_text(HOSTILE)  # the files, made in a process of their own

@@ -171,7 +171,8 @@ def test_stalled_input_stops_the_run_naming_it(tmp_path):
 
 STALL_SCRIPT = textwrap.dedent(
     """
-    import resource, sys
+    import sys
+    from pathlib import Path
     from collections.abc import Iterator
     import numpy as np
     from types import ModuleType
@@ -211,11 +212,14 @@ STALL_SCRIPT = textwrap.dedent(
         run_graph(built, batch_size=4096)
     except NodeError as exc:
         print("ERROR:", exc)
-    print("MAXRSS_KB:", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    # VmHWM, this process's own peak (ru_maxrss would start from pytest's, the parent's)
+    status = Path("/proc/self/status").read_text().splitlines()
+    print("MAXRSS_KB:", next(x for x in status if x.startswith("VmHWM:")).split()[1])
     """
 )
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
 @pytest.mark.parametrize("b", ["{plugin: gen, field: gyro, start_s: 1000000}",
                                "{plugin: gen, field: gyro, silent: true}"])  # fmt: skip
 def test_stalled_endless_input_has_bounded_memory(tmp_path, b):
