@@ -1,8 +1,10 @@
 """Every example in README.md and docs/*.md runs, exactly as a reader would type it.
 
 * ```sh / ```bash / ```shell / ```console blocks: each `imupipe ...` command runs in a
-  subprocess, in a temporary folder holding a fresh copy of ``examples/`` (the commands
-  are written to be typed at the repository root). The blocks of one page run in order,
+  temporary folder holding a fresh copy of ``examples/`` (the commands are written to be
+  typed at the repository root): in this process, through the same Typer app the
+  console script runs (a new interpreter per command cost most of the suite's time), or
+  in bash when the line uses shell syntax (a redirection, a pipe, an unquoted glob). The blocks of one page run in order,
   in the same folder, so a page can make a file and then use it. In ```console blocks
   only `$ ` lines are commands. A line's `&&`-joined parts that are not `imupipe`
   commands (`pip install`, `pytest`, `cd`) are not run: the test environment already
@@ -161,7 +163,31 @@ def workspace(tmp_path: Path) -> Path:
     return tmp_path
 
 
-def run_imupipe(command: str, cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess:
+def needs_shell(command: str) -> bool:
+    """True if ``command`` uses shell syntax (outside quotes) that only bash can run."""
+    quote = None
+    for c in command:
+        if quote:
+            if c == quote:
+                quote = None
+        elif c in "'\"":
+            quote = c
+        elif c in "|&;<>()$`*?[]{}~\\":
+            return True
+    return False
+
+
+def run_imupipe(command: str, cwd: Path, env: dict[str, str]):
+    """Run one `imupipe ...` command line in ``cwd``: in-process unless it needs bash."""
+    if not needs_shell(command):
+        from tests.conftest import run_cli_in_process
+
+        words = shlex.split(command)
+        assert words[0] == "imupipe", command
+        with pytest.MonkeyPatch.context() as mp:
+            for key in ("HOME", "PYTHONUSERBASE", "MPLBACKEND"):
+                mp.setenv(key, env[key])
+            return run_cli_in_process(*words[1:], cwd=cwd)
     # `imupipe` is this interpreter's imupipe, whatever PATH holds.
     script = f'imupipe() {{ {shlex.quote(sys.executable)} -m imupipe "$@"; }}\n{command}\n'
     return subprocess.run(
@@ -211,8 +237,8 @@ def check_page(page: Path, ws: Path, env: dict[str, str]) -> tuple[list[str], in
 
 @pytest.fixture(scope="module")
 def page_results(tmp_path_factory, env) -> dict[Path, tuple[list[str], int]]:
-    """Every page checked once, pages in parallel (each page's blocks in order)."""
-    from concurrent.futures import ThreadPoolExecutor
+    """Every page checked once, one after the other (the commands run in this process,
+    each in its page's folder), each page's blocks in order."""
 
     def one(page: Path) -> tuple[list[str], int]:
         ws = workspace(tmp_path_factory.mktemp(page.stem))
@@ -221,8 +247,7 @@ def page_results(tmp_path_factory, env) -> dict[Path, tuple[list[str], int]]:
         except Exception as exc:  # e.g. a timeout: report it as this page's failure
             return [f"{page.relative_to(REPO)}: {exc}"], 1
 
-    with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 2)) as pool:
-        return dict(zip(PAGES, pool.map(one, PAGES), strict=True))
+    return {page: one(page) for page in PAGES}
 
 
 @pytest.mark.parametrize("page", PAGES, ids=[str(p.relative_to(REPO)) for p in PAGES])
@@ -274,3 +299,9 @@ def test_parser_finds_commands_graphs_and_markers(tmp_path):
     assert frag.marker == ("no-test", "a fragment") and is_graph(frag)
     assert saved.marker == ("save-as", "examples/g.yaml") and is_graph(saved)
     assert not is_graph(fragment2)
+
+
+def test_shell_syntax_sends_a_command_to_bash():
+    assert not needs_shell("imupipe run g.yaml --each 'data/*.csv' --set a.b=-8.1")
+    assert needs_shell("imupipe --show-completion > imupipe-completion.sh")
+    assert needs_shell("imupipe run data/*.yaml") and needs_shell("imupipe info $LOG")
