@@ -43,6 +43,7 @@ class CliResult:
     returncode: int
     stdout: str
     stderr: str
+    stdout_bytes: bytes = b""  # as written (``stdout`` has Click's \r\n -> \n)
 
 
 def run_cli_in_process(
@@ -69,7 +70,7 @@ def run_cli_in_process(
         stderr += "Traceback (most recent call last):\n" + "".join(
             traceback.format_exception(type(exc), exc, exc.__traceback__)
         )
-    return CliResult(result.exit_code, result.stdout, stderr)
+    return CliResult(result.exit_code, result.stdout, stderr, result.stdout_bytes)
 
 
 @pytest.fixture

@@ -22,21 +22,17 @@ from typer.testing import CliRunner
 
 from imupipe.serial import Faults, PtyEmulator
 from imupipe.serial.frames import encode_raw_records, fletcher8
-from tests.conftest import DATA
+from tests.conftest import DATA, CliResult, run_cli_in_process
 from tests.serial.records import attitude_records, raw_records
 
 RAW_FIELDS = ("accel", "temp", "gyro", "mag", "mag_ref")
 TIMEOUT = 60  # generous: the machine is shared
 
 
-def imupipe(*args: str, cwd: Path, timeout: float = TIMEOUT) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "imupipe", *args],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+def imupipe(*args: str, cwd: Path, timeout: float = TIMEOUT) -> CliResult:
+    """``imupipe ARGS`` in this process (the emulator is a thread here); the tests of
+    signals and of ``emulate`` start real processes with :func:`popen`."""
+    return run_cli_in_process(*args, cwd=cwd, timeout=timeout)
 
 
 def popen(*args: str, cwd: Path, stdout=subprocess.DEVNULL) -> subprocess.Popen:
@@ -321,29 +317,23 @@ def test_record_console_on_raw_prints_the_thesis_console_of_the_live_data(tmp_pa
     reference = (tmp_path / "ref.txt").read_bytes()
     rec = raw_columns(*read_csv(log))
     with PtyEmulator(rec, "raw", speed=None) as emu:
-        r = subprocess.run(
-            [sys.executable, "-m", "imupipe", "record", emu.path, "out.csv", "-n", "300",
-             "--console"],
-            cwd=tmp_path, capture_output=True, timeout=TIMEOUT,
-        )  # fmt: skip
+        r = imupipe("record", emu.path, "out.csv", "-n", "300", "--console", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.count(b"Formula 1:") == 281  # DCM0 from the first 20 samples, then 280
-    assert r.stdout == reference  # byte for byte what the thesis graph prints for the file
+    out = r.stdout_bytes
+    assert out.count(b"Formula 1:") == 281  # DCM0 from the first 20 samples, then 280
+    assert out == reference  # byte for byte what the thesis graph prints for the file
 
 
 def test_record_console_on_thesis_reprints_the_received_blocks(tmp_path):
     rec = attitude_records(100, seed=9)
     with PtyEmulator(rec, "thesis", speed=None) as emu:
-        r = subprocess.run(
-            [sys.executable, "-m", "imupipe", "record", emu.path, "out.csv", "-d", "thesis",
-             "-n", "20", "--console"],
-            cwd=tmp_path, capture_output=True, timeout=TIMEOUT,
-        )  # fmt: skip
+        r = imupipe("record", emu.path, "out.csv", "-d", "thesis", "-n", "20", "--console",
+                    cwd=tmp_path)  # fmt: skip
     assert r.returncode == 0, r.stderr
-    stderr = r.stderr.decode()
+    stderr = r.stderr
     assert "recorded 20 samples" in stderr and "samples=20" in stderr
     assert "gyro_ok=True" in stderr  # the board's header status is in the stats
-    assert r.stdout == b"".join(emu.units[:20])  # the blocks as the board printed them
+    assert r.stdout_bytes == b"".join(emu.units[:20])  # the blocks as the board printed them
     assert len((tmp_path / "out.csv").read_text().splitlines()) == 21
 
 
@@ -442,7 +432,7 @@ def test_emulate_sigint_exits_130_and_removes_the_port(tmp_path):
     emu = popen("emulate", str(log), "--link", str(link), cwd=tmp_path, stdout=subprocess.PIPE)
     try:
         assert first_line(emu) == str(link)
-        r = imupipe("record", str(link), "out.csv", "--duration", "0.5", cwd=tmp_path)
+        r = imupipe("record", str(link), "out.csv", "--count", "25", cwd=tmp_path)
         assert r.returncode == 0, r.stderr
         emu.send_signal(signal.SIGINT)
         _, emu_err = emu.communicate(timeout=TIMEOUT)
@@ -451,7 +441,7 @@ def test_emulate_sigint_exits_130_and_removes_the_port(tmp_path):
     assert emu.returncode == 130, emu_err
     assert not os.path.lexists(link)
     header, rows = read_csv(tmp_path / "out.csv")
-    assert 5 <= len(rows) <= 60  # ~25 samples in 0.5 s at 50 Hz
+    assert len(rows) == 25  # a count, not a duration: the same on a busy machine
     got, want = raw_columns(header, rows), raw_columns(*read_csv(log))
     for name in RAW_FIELDS:
         assert (got[name] == want[name][: len(rows)]).all(), name
