@@ -9,7 +9,8 @@ import shutil
 import pytest
 
 from imupipe.fleet.batchrun import EachError, plan_jobs, run_job
-from tests.conftest import REPO, run_cli
+from tests.conftest import REPO
+from tests.conftest import run_cli_in_process as run_cli  # the app in this process
 
 RAW = REPO / "examples" / "data" / "synth-a.raw.csv"
 GRAPH = """\
@@ -71,7 +72,7 @@ def test_each_runs_every_input_and_reports_the_broken_one(fleet, jobs):
 def test_each_all_good_exits_0_and_set_still_applies(fleet):
     r = run_cli(
         "run", "graph.yaml", "--each", "logs/a.csv", "--each", "logs/b.csv", "--out-dir", "res",
-        "--set", "stages.dcm_init.samples=10",
+        "--set", "stages.dcm_init.samples=10", "--jobs", "1",  # no pool: jobs are tested above
         cwd=fleet,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
