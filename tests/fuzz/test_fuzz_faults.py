@@ -4,6 +4,7 @@ synchronised on conditions (a file holding N lines), never on sleeps."""
 
 from __future__ import annotations
 
+import io
 import os
 import resource
 import signal
@@ -89,14 +90,15 @@ def test_record_flushes_and_exits_128_plus_n_on_sigterm_and_sighup(tmp_path, sig
 
 @pytest.fixture(scope="module")
 def big_csv(tmp_path_factory) -> Path:
-    n = 400_000
-    t = np.arange(n, dtype=np.int64) * 10_000_000
-    v = np.random.default_rng(0).normal(size=(n, 3))
+    n, k = 400_000, 4_000  # k random rows, repeated under a steady clock (savetxt is slow)
+    v = io.StringIO()
+    np.savetxt(v, np.random.default_rng(0).normal(size=(k, 3)), fmt="%.17g", delimiter=",")
+    rows = v.getvalue().splitlines()
     path = tmp_path_factory.mktemp("big") / "big.csv"
-    with path.open("w") as f:
-        f.write("t_ns,accel_x [g],accel_y [g],accel_z [g]\n")
-        np.savetxt(f, np.column_stack([t, v]), fmt=["%d", "%.17g", "%.17g", "%.17g"],
-                   delimiter=",")
+    path.write_text(
+        "t_ns,accel_x [g],accel_y [g],accel_z [g]\n"
+        + "".join(f"{i * 10_000_000},{rows[i % k]}\n" for i in range(n))
+    )
     return path
 
 
@@ -289,7 +291,7 @@ def test_record_on_a_port_that_cannot_be_opened_leaves_outputs_untouched(tmp_pat
 
 HOSTILE = textwrap.dedent(
     r'''
-    import gzip, resource, struct, sys, zlib
+    import struct, sys, zlib
     from pathlib import Path
     import zstandard
     from typer.testing import CliRunner
@@ -303,10 +305,21 @@ HOSTILE = textwrap.dedent(
     (d / "rec.yaml").write_text("imupipe: 1\nsources: &s {s: {plugin: csv, path: [*s]}}\n")
     (d / "header.csv").write_text("t_ns," + "a" * (10 << 20) + "\n1,2\n")
     (d / "cols.csv").write_text("t_ns," + ",".join(f"c{i}" for i in range(10**6)) + "\n")
-    with gzip.open(d / "bomb.csv.gz", "wb") as f:
-        f.write(b"t_ns,accel_x [g],accel_y [g],accel_z [g]\n")
-        for _ in range(1024):
-            f.write(b"\n" * (1 << 20))
+    # 1 GiB of newlines under a CSV header, gzip level 9 (about 1 MB): each MiB is
+    # compressed once, after a full flush (which resets the window, so every further
+    # MiB compresses to the same bytes), and repeated; compressing it all took 5 s
+    head, unit, n = b"t_ns,accel_x [g],accel_y [g],accel_z [g]\n", b"\n" * (1 << 20), 1024
+    z = zlib.compressobj(9, zlib.DEFLATED, -15)
+    first = z.compress(head + unit) + z.flush(zlib.Z_FULL_FLUSH)
+    piece = z.compress(unit) + z.flush(zlib.Z_FULL_FLUSH)
+    assert z.compress(unit) + z.flush(zlib.Z_FULL_FLUSH) == piece
+    crc = zlib.crc32(head + unit)
+    for _ in range(n - 1):
+        crc = zlib.crc32(unit, crc)
+    (d / "bomb.csv.gz").write_bytes(
+        b"\x1f\x8b\x08\x00\0\0\0\0\x02\xff" + first + piece * (n - 1)
+        + z.flush(zlib.Z_FINISH) + struct.pack("<II", crc, (len(head) + n * len(unit)) % 2**32)
+    )
     MAGIC = b"\x89MCAP0\r\n"
     def rec(op, body): return struct.pack("<BQ", op, len(body)) + body
     def s(x): b = x.encode(); return struct.pack("<I", len(b)) + b
