@@ -4,6 +4,7 @@ read back by rosbags on both sides; ROS 2 output read by every distro's rules.""
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +40,19 @@ def plain(value, *, drop_seq: bool):
 
 
 def read_all(path: Path, *, drop_seq: bool = False) -> dict[str, tuple[str, list, list]]:
-    """topic -> (type, [log times], [decoded messages]) via rosbags."""
+    """topic -> (type, [log times], [decoded messages]) via rosbags (the bundled bags
+    decoded once per session: several tests compare against the same bag; read only)."""
+    if Path(path).is_relative_to(DATA):
+        return _read_bundled(Path(path), drop_seq)
+    return _read_all(path, drop_seq)
+
+
+@functools.cache
+def _read_bundled(path: Path, drop_seq: bool) -> dict[str, tuple[str, list, list]]:
+    return _read_all(path, drop_seq)
+
+
+def _read_all(path: Path, drop_seq: bool) -> dict[str, tuple[str, list, list]]:
     out: dict[str, tuple[str, list, list]] = {}
     with AnyReader([path]) as r:
         for c in r.connections:
