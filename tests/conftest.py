@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import subprocess
 import sys
 import traceback
@@ -14,6 +15,15 @@ import pytest
 
 DATA = Path(__file__).parent / "data"
 REPO = Path(__file__).parent.parent
+
+
+def pytest_configure(config) -> None:
+    """Ctrl-C as in a terminal. A command started in the background by a script (`cmd &`
+    without job control, as some CI runners and nohup do) inherits SIGINT ignored, and an
+    ignored signal stays ignored in every child: the tests that interrupt a subprocess
+    would then wait for it in vain. Python's own handler is inherited as the default."""
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture

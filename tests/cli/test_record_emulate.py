@@ -102,10 +102,19 @@ def wait_until(cond, timeout: float = TIMEOUT, what: str = "condition") -> None:
 
 
 def wait_sent_and_read(emu: PtyEmulator, k: int) -> None:
-    """Until the first ``k`` records were written and the reader has read every byte."""
+    """Until the first ``k`` records were written and the reader has read every byte.
+
+    Bytes the reader has read are parsed before it looks at the stop flag the signal
+    sets, so nothing needs time to "settle" after this. The empty input queue must hold
+    for a few polls: the pty moves written bytes to it from a kernel work queue."""
     wait_until(lambda: emu.truth.written[:k].all(), what=f"{k} records written")
-    wait_until(lambda: emu._inq() == 0, what="the reader to read everything")
-    time.sleep(0.3)  # let it parse (and pass on) what it read
+    quiet = [0]
+
+    def drained() -> bool:
+        quiet[0] = quiet[0] + 1 if emu._inq() == 0 else 0
+        return quiet[0] >= 3
+
+    wait_until(drained, what="the reader to read everything")
 
 
 def interrupt_when_read(proc: subprocess.Popen, *sent: tuple[PtyEmulator, int]) -> str:
