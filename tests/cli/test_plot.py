@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import struct
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +15,7 @@ from imupipe.pipeline.executor import run_graph
 from imupipe.pipeline.schema import Field, Schema
 from imupipe.registry import load_registry
 from imupipe.testing import build_yaml, make_batch, make_registry, run_yaml
+from tests.conftest import run_cli_in_process
 
 pytest.importorskip("matplotlib")
 
@@ -42,12 +41,7 @@ def orientation_csv(tmp_path_factory) -> Path:
     """The thesis graph's orientation output for the bundled recording."""
     out = tmp_path_factory.mktemp("thesis") / "synth-a.orientation.csv"
     graph = str(REPO / "examples/thesis_to_csv.yaml")
-    r = subprocess.run(
-        [sys.executable, "-m", "imupipe", "run", graph, "--set", f"sinks.out.path={out}"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    r = run_cli_in_process("run", graph, "--set", f"sinks.out.path={out}")
     assert r.returncode == 0, r.stderr
     return out
 
