@@ -172,6 +172,7 @@ def test_stalled_input_stops_the_run_naming_it(tmp_path):
 STALL_SCRIPT = textwrap.dedent(
     """
     import sys
+    from pathlib import Path
     from collections.abc import Iterator
     import numpy as np
     from types import ModuleType
@@ -211,15 +212,14 @@ STALL_SCRIPT = textwrap.dedent(
         run_graph(built, batch_size=4096)
     except NodeError as exc:
         print("ERROR:", exc)
-    # VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the (v)forking
-    # parent, so a test run's own size would count
-    with open("/proc/self/status") as status:
-        hwm = next(line for line in status if line.startswith("VmHWM:"))
-    print("MAXRSS_KB:", int(hwm.split()[1]))
+    # VmHWM, this process's own peak (ru_maxrss would start from pytest's, the parent's)
+    status = Path("/proc/self/status").read_text().splitlines()
+    print("MAXRSS_KB:", next(x for x in status if x.startswith("VmHWM:")).split()[1])
     """
 )
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
 @pytest.mark.parametrize("b", ["{plugin: gen, field: gyro, start_s: 1000000}",
                                "{plugin: gen, field: gyro, silent: true}"])  # fmt: skip
 def test_stalled_endless_input_has_bounded_memory(tmp_path, b):
