@@ -56,7 +56,15 @@ METRICS = ("total_rmse_deg", "heading_rmse_deg", "inclination_rmse_deg")
 GRID = {
     "tau_acc_s": (2.0, 3.0, 4.5),
     "tau_mag_s": (9.0, 20.0, 30.0, 45.0),
-    "bias_tau_s": (None, 300.0),
+    "bias_tau_s": (None, 100.0, 300.0),
+}
+
+#: The leave-one-out grid for robust 6D (scored on the inclination): the accelerometer
+#: time constant and the motion bias estimate (off, VQF's 100 s, 300 s), the two settings
+#: that act without a magnetometer.
+GRID_6D = {
+    "tau_acc_s": (2.0, 3.0, 4.5),
+    "bias_tau_s": (None, 100.0, 300.0),
 }
 
 
@@ -68,8 +76,8 @@ def _robust(tr, params=None):
     return run_robust(tr["t_ns"], tr["gyro"], tr["accel"], tr["mag"], params)[0]
 
 
-def _robust6d(tr):
-    return run_robust(tr["t_ns"], tr["gyro"], tr["accel"], None)[0]
+def _robust6d(tr, params=None):
+    return run_robust(tr["t_ns"], tr["gyro"], tr["accel"], None, params)[0]
 
 
 def _vqf(tr):
@@ -99,6 +107,7 @@ ESTIMATORS = {
     "vqf6d": _vqf6d,
 }
 SIX_D = {"robust6d", "vqf6d"}
+TUNED = {"robust", "robust6d"}  # the estimators whose defaults were chosen on these trials
 DEFAULT_ESTIMATORS = "thesis,robust,vqf,madgwick,robust6d,vqf6d"
 
 
@@ -134,21 +143,35 @@ def score(dcm, tr) -> dict:
     return orientation_errors(dcm, tr["quat"], tr["movement"])
 
 
-def grid_points() -> list[dict]:
-    keys = list(GRID)
-    return [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*GRID.values())]
+def grid_points(grid: dict | None = None) -> list[dict]:
+    grid = GRID if grid is None else grid
+    keys = list(grid)
+    return [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*grid.values())]
 
 
-def leave_one_out(trials: list[dict], names: list[str]) -> dict:
-    """Robust-mode LOO over :data:`GRID`: per left-out trial, the point chosen on the
+def _params6d(point: dict) -> RobustParams:
+    """A 6D grid point as parameters (its names are the 6D defaults' fields)."""
+    names = {"bias_tau_s": "bias_tau_6d_s", "tau_acc_s": "tau_acc_s"}
+    return RobustParams(**{names[k]: v for k, v in point.items()})
+
+
+def leave_one_out(trials: list[dict], names: list[str], *, six_d: bool = False) -> dict:
+    """Robust-mode LOO over :data:`GRID` (total RMSE), or with ``six_d`` robust 6D over
+    :data:`GRID_6D` (inclination RMSE): per left-out trial, the point chosen on the
     others and its score there; also the point the whole set would choose."""
-    table = []  # [point][trial] total RMSE
-    points = grid_points()
+    table = []  # [point][trial] RMSE
+    points = grid_points(GRID_6D if six_d else GRID)
+    label = "6D grid" if six_d else "grid"
     for k, point in enumerate(points):
-        params = RobustParams(**point)
-        row = [score(_robust(tr, params), tr)["total_rmse_deg"] for tr in trials]
+        if six_d:
+            params = _params6d(point)
+            row = [score(_robust6d(tr, params), tr)["inclination_rmse_deg"] for tr in trials]
+        else:
+            params = RobustParams(**point)
+            row = [score(_robust(tr, params), tr)["total_rmse_deg"] for tr in trials]
         table.append(row)
-        print(f"  grid {k + 1}/{len(points)} {point}: mean {np.mean(row):.3f}", file=sys.stderr)
+        print(f"  {label} {k + 1}/{len(points)} {point}: mean {np.mean(row):.4f}",
+              file=sys.stderr)  # fmt: skip
     t = np.array(table)
     chosen, held_out = {}, {}
     for i, name in enumerate(names):
@@ -190,7 +213,11 @@ def main(argv: list[str] | None = None) -> int:
             res["seconds"] = time.perf_counter() - t0
             results[est][name] = res
             print(f"  {name:40s} {est:9s} done in {res['seconds']:6.2f} s", file=sys.stderr)
-    loo = leave_one_out(trials, trial_names) if args.loo and "robust" in names else None
+    loo = {}
+    if args.loo and "robust" in names:
+        loo["robust"] = leave_one_out(trials, trial_names)
+    if args.loo and "robust6d" in names:
+        loo["robust6d"] = leave_one_out(trials, trial_names, six_d=True)
     (_markdown if args.markdown else _text)(names, trial_names, results, loo)
     return 0
 
@@ -203,9 +230,9 @@ def _summary(est, trial_names, results, loo):
     vals = [results[est][tn][_key_metric(est)] for tn in trial_names]
     worst = int(np.argmax(vals))
     loo_mean = None
-    if est == "robust" and loo is not None:
-        loo_mean = float(np.mean([loo["held_out"][tn] for tn in trial_names]))
-    elif est != "robust":
+    if est in loo:
+        loo_mean = float(np.mean([loo[est]["held_out"][tn] for tn in trial_names]))
+    elif est not in TUNED:
         loo_mean = float(np.mean(vals))  # not tuned on these trials
     return float(np.mean(vals)), trial_names[worst][:2], vals[worst], loo_mean
 
@@ -220,16 +247,19 @@ def _markdown(names, trial_names, results, loo):
     for group, label in ((nine, "total RMSE (°)"), (six, "inclination RMSE (°), 6D")):
         if not group:
             continue
+        # 6D: robust and VQF are a few 1e-5 apart: more digits (mean and LOO mean: two more)
+        pr = 3 if group is six else 2
         print("\n| trial | " + " | ".join(group) + " |")
         print("|---|" + "---:|" * len(group))
         for tn in trial_names:
-            cells = [f"{results[e][tn][_key_metric(e)]:.2f}" for e in group]
+            cells = [f"{results[e][tn][_key_metric(e)]:.{pr}f}" for e in group]
             print(f"| {_short(tn)} | " + " | ".join(cells) + " |")
         sums = {e: _summary(e, trial_names, results, loo) for e in group}
-        print("| **mean** | " + " | ".join(f"**{sums[e][0]:.2f}**" for e in group) + " |")
-        print("| worst trial | " + " | ".join(f"{sums[e][2]:.2f} ({sums[e][1]})" for e in group)
+        print("| **mean** | " + " | ".join(f"**{sums[e][0]:.{pr + 2}f}**" for e in group)
               + " |")  # fmt: skip
-        cells = ["—" if sums[e][3] is None else f"{sums[e][3]:.2f}" for e in group]
+        print("| worst trial | " + " | ".join(f"{sums[e][2]:.{pr}f} ({sums[e][1]})" for e in group)
+              + " |")  # fmt: skip
+        cells = ["—" if sums[e][3] is None else f"{sums[e][3]:.{pr + 2}f}" for e in group]
         print("| leave-one-out mean | " + " | ".join(cells) + " |")
         print(f"\n({label})")
     if nine:
@@ -241,24 +271,26 @@ def _markdown(names, trial_names, results, loo):
                 r = results[e][tn]
                 cells += [f"{r['heading_rmse_deg']:.2f}", f"{r['inclination_rmse_deg']:.2f}"]
             print(f"| {_short(tn)} | " + " | ".join(cells) + " |")
-    if loo is not None:
+    if loo:
         _print_loo(trial_names, loo, markdown=True)
 
 
-def _print_loo(trial_names, loo, *, markdown: bool):
-    print()
-    if markdown:
-        print("| left out | chosen on the other trials | score on the left-out trial |")
-        print("|---|---|---:|")
-    for tn in trial_names:
-        c = loo["chosen"][tn]
-        point = ", ".join(f"{k}={v}" for k, v in c.items())
+def _print_loo(trial_names, loos, *, markdown: bool):
+    for est, loo in loos.items():
+        what = "robust 6D, inclination RMSE" if est == "robust6d" else "robust, total RMSE"
+        print(f"\nleave-one-out, {what}:")
         if markdown:
-            print(f"| {_short(tn)} | {point} | {loo['held_out'][tn]:.2f} |")
-        else:
-            print(f"LOO {tn:40s} {point:55s} {loo['held_out'][tn]:8.3f}")
-    best = ", ".join(f"{k}={v}" for k, v in loo["best_all"].items())
-    print(f"\nchosen on all {len(trial_names)} trials: {best}")
+            print("\n| left out | chosen on the other trials | score on the left-out trial |")
+            print("|---|---|---:|")
+        for tn in trial_names:
+            c = loo["chosen"][tn]
+            point = ", ".join(f"{k}={v}" for k, v in c.items())
+            if markdown:
+                print(f"| {_short(tn)} | {point} | {loo['held_out'][tn]:.2f} |")
+            else:
+                print(f"LOO {tn:40s} {point:55s} {loo['held_out'][tn]:8.3f}")
+        best = ", ".join(f"{k}={v}" for k, v in loo["best_all"].items())
+        print(f"\nchosen on all {len(trial_names)} trials: {best}")
 
 
 def _text(names, trial_names, results, loo):
@@ -280,10 +312,10 @@ def _text(names, trial_names, results, loo):
     for est in names:
         mean, wn, wv, lm = _summary(est, trial_names, results, loo)
         what = "inclination" if est in SIX_D else "total"
-        lm_s = "—" if lm is None else f"{lm:.3f}"
-        print(f"{est:9s} {what:11s} mean {mean:.3f}  worst {wv:.3f} (trial {wn})  "
+        lm_s = "—" if lm is None else f"{lm:.4f}"
+        print(f"{est:9s} {what:11s} mean {mean:.4f}  worst {wv:.3f} (trial {wn})  "
               f"leave-one-out mean {lm_s}")  # fmt: skip
-    if loo is not None:
+    if loo:
         _print_loo(trial_names, loo, markdown=False)
 
 

@@ -16,6 +16,7 @@ import math
 from imupipe._jit import jitable
 
 __all__ = [
+    "atan2_small",
     "jitable",
     "orthonormalise",
     "rodrigues",
@@ -26,6 +27,24 @@ __all__ = [
 #: Below this squared angle (0.05 rad) :func:`rotation_axis` uses the Taylor series of
 #: sin and 1 − cos to four terms: the first term left out is below 1e-16 of the result.
 _SERIES_MAX2 = 0.05 * 0.05
+
+
+#: :func:`atan2_small` uses the series for ``|y/x|`` up to this: its first term left out,
+#: ``r¹³/13``, is below 1e-16 of the result.
+_ATAN_SERIES_MAX = 0.05
+
+
+@jitable
+def atan2_small(y, x):
+    """``atan2(y, x)``; for a small angle (``x > 0``, ``|y| ≤ 0.05·x``, as the per-sample
+    corrections of the robust kernel are) by the Taylor series of ``atan(y/x)``: exact to
+    rounding and no libm call, which costs more than the rest of a correction step."""
+    if x > 0.0 and abs(y) <= _ATAN_SERIES_MAX * x:
+        r = y / x
+        r2 = r * r
+        tail = 1.0 / 7.0 - r2 * (1.0 / 9.0 - r2 / 11.0)
+        return r * (1.0 - r2 * (1.0 / 3.0 - r2 * (0.2 - r2 * tail)))
+    return math.atan2(y, x)
 
 
 @jitable

@@ -40,18 +40,23 @@ estimation with bias estimation and magnetic disturbance rejection", Information
    field that stays consistent for ``mag_new_s`` of motion (faster than
    ``mag_new_min_rate_rad_s``) becomes the reference: a permanent change of
    environment, or a magnet attached to the body, is accepted.
-5. **Gyro bias.** At rest (gyro and accel deviations from their low-passes below
-   thresholds for ``rest_min_s``) the bias follows the low-passed gyro. Optionally
-   (``bias_tau_s``, off by default) it also low-passes the inclination correction rate
-   in motion (clipped to ``±bias_clip_rad_s`` per axis), an integral term: an
-   uncorrected bias makes the corrections settle at exactly that rate.
+5. **Gyro bias**, VQF's Kalman filter. The bias covariance grows as time passes (the
+   bias learnt at rest ages). At rest (gyro and accel deviations from their low-passes
+   below thresholds for ``rest_min_s``) the low-passed gyro measures the bias; the gain
+   falls as the rest goes on, so the bias averages the rest and the onset of motion at
+   its end hardly moves it. In motion (``bias_tau_s``, off by default in 9D;
+   ``bias_tau_6d_s``, VQF's 100 s, in 6D) the inclination correction rate measures it
+   as the accelerometer low-pass saw it, through the low-passed rotation ``LP(R)``:
+   an uncorrected bias makes the corrections settle at exactly that rate, and where the
+   body turns within the filter's time constant the measurement is discounted.
 6. **6D variant.** ``use_mag=False`` (or no magnetometer input): inclination only, the
    heading is the gyro's (free).
 7. **Re-orthonormalisation** every step (:func:`~.kernel_steps.orthonormalise`).
 
-All gains are time constants in seconds, evaluated from each sample's ``dt`` (to 1 %),
-so the filter behaves the same at any sample rate and across rate changes. After a gap
-(``dt > max_gap_s``) the gyro step is skipped and the start-up convergence restarts.
+All gains are time constants in seconds, evaluated from each sample's ``dt`` (to within
+3e-4, :data:`_DT_TOL`), so the filter behaves the same at any sample rate and across
+rate changes. After a gap (``dt > max_gap_s``) the gyro step is skipped and the start-up
+convergence restarts.
 
 Resumable: :class:`RobustState` carries everything between batches and every operation is
 done sample by sample in stream order, so any batch split gives bit-identical results.
@@ -72,7 +77,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .dcm import InitAccumulator, _jit, resolve_backend
-from .kernel_steps import jitable, orthonormalise, rodrigues, rotation_axis, write_dcm
+from .kernel_steps import (
+    atan2_small,
+    jitable,
+    orthonormalise,
+    rodrigues,
+    rotation_axis,
+    write_dcm,
+)
 
 __all__ = [
     "COUNTER_NAMES",
@@ -158,10 +170,15 @@ class RobustParams:
         Angular rate above which the heading gain falls as ``(ref/|ω − b|)²`` (a
         magnetometer that lags the gyro errs in proportion to the rate); None: off.
     bias_tau_s
-        Motion bias estimation: time constant with which the bias follows the
-        inclination correction rate (None or ``inf``: off, the default: on BROAD, whose
-        bias is learnt at rest, it costs accuracy; for streams without rest phases try
-        100–300 s). Keep it well above ``tau_acc_s``.
+        Motion bias estimation (9D): VQF's ``biasForgettingTime``, the time constant with
+        which the bias follows the inclination correction rate in long motion (lower
+        right after a rest). None or ``inf``: off, the default (chosen by leave-one-out
+        on BROAD's total error, whose bias is learnt at rest; for streams without rest
+        phases try 100–300 s). Keep it well above ``tau_acc_s``.
+    bias_tau_6d_s
+        ``bias_tau_s`` for 6D (``use_mag=False`` or no magnetometer), where the inclination
+        is all there is to correct; default VQF's 100 s (``biasForgettingTime``), chosen by
+        leave-one-out on BROAD's 6D inclination (docs/accuracy.md). None: off.
     bias_clip_rad_s
         Largest bias (per axis) that is estimated, largest correction rate fed to the
         bias, and largest low-passed rate that still counts as rest.
@@ -174,8 +191,8 @@ class RobustParams:
     rest_lp_tau_s
         Low-pass time constant of ``ω̄`` and ``ā`` for the rest detection.
     rest_bias_tau_s
-        At rest, bias (and learnt gravity) follow the gyro (``|a|``) with this time
-        constant.
+        At rest, the learnt gravity follows ``|a|`` with this time constant (the bias
+        follows the gyro with VQF's Kalman gain, ``_BIAS_SIGMA_REST``).
     init_samples
         DCM init window (thesis ``dcm_init``): DCM0 from the summed accel and mag of the
         first samples (:func:`~.dcm.initial_dcm`), emitted on the last of them.
@@ -202,7 +219,8 @@ class RobustParams:
     mag_new_s: float = 20.0
     mag_new_min_rate_rad_s: float = math.radians(20.0)
     mag_rate_ref_rad_s: float | None = None
-    bias_tau_s: float | None = None
+    bias_tau_s: float | None = 300.0
+    bias_tau_6d_s: float | None = 100.0
     bias_clip_rad_s: float = math.radians(2.0)
     rest_gyro_rad_s: float = math.radians(2.0)
     rest_acc: float = 0.05
@@ -230,6 +248,7 @@ class RobustParams:
             pos(name)
         pos("gravity", allow_none=True)
         pos("bias_tau_s", allow_none=True, allow_inf=True)
+        pos("bias_tau_6d_s", allow_none=True, allow_inf=True)
         pos("max_gap_s", allow_none=True)
         pos("mag_rate_ref_rad_s", allow_none=True, allow_inf=True)
         if not (isinstance(self.mag_reject_factor, (int, float)) and self.mag_reject_factor >= 1
@@ -281,11 +300,30 @@ _A_REJ_T = 37  # accelerometer rejection time
 _LP_ON = 38  # 1 once the accel low-pass left its running-mean start-up
 _S2 = 39  # short accel low-pass for the gating (3), strapdown frame in body axes
 _DTC = 42  # the time step the current gains are computed for
-_NSTATE = 43
+_BP = 43  # covariance P of the bias estimate (3 x 3 row-major), (rad/s)²
+_RL0 = 52  # low-pass of R (rows I, J, K: 9) and of (R·b) x, y (2): state 1 (11)
+_RL1 = 63  # … state 2 (11)
+_RLY = 74  # … their outputs, LP(R) and LP(R·b) (11)
+_NSTATE = 85
 
-#: Relative change of the time step that makes the kernel recompute its gains (the
-#: filters' fractions are exact for a time step within this of the actual one).
-_DT_TOL = 0.01
+#: VQF's bias standard deviations (``biasSigmaInit``, ``biasSigmaMotion``,
+#: ``biasSigmaRest``), rad/s: the bias before the first rest, the error of one motion
+#: measurement, and the bias as known at rest. They schedule the motion bias gain.
+_BIAS_SIGMA_INIT = math.radians(0.5)
+_BIAS_SIGMA_MOTION = math.radians(0.1)
+_BIAS_SIGMA_REST = math.radians(0.03)
+#: VQF's ``biasForgettingTime`` (s): the bias variance grows from 0 to σ_motion² in this
+#: time when ``bias_tau_s`` is None (motion bias estimate off).
+_BIAS_FORGET_S = 100.0
+#: VQF's ``biasVerticalForgettingFactor``: the vertical part of the motion measurement
+#: (which the accelerometer cannot see) weighs this much of the horizontal part.
+_BIAS_VERTICAL_FACTOR = 1e-4
+
+#: The kernel's gains are quadratics in the time step, fitted through the exact gains at
+#: ``dtc`` and ``dtc·(1 ± _DT_TOL)`` (:func:`_gain_poly`), refitted when a step leaves that
+#: range: a jittery clock costs no libm calls per sample, and the gains stay within 3e-4
+#: of exact (a constant step gets them exactly).
+_DT_TOL = 0.25
 
 # parameter vector
 (_P_TA, _P_TM, _P_MAG, _P_GFIX, _P_AACC, _P_AREJ, _P_AMAX, _P_ASUS, _P_MNTH, _P_MDTH, _P_MLPT,
@@ -313,7 +351,7 @@ def _param_vector(p: RobustParams) -> list[float]:
     v[_P_MNEW] = float(p.mag_new_s)
     v[_P_MNEWR] = float(p.mag_new_min_rate_rad_s)
     v[_P_WRM] = math.inf if p.mag_rate_ref_rad_s is None else float(p.mag_rate_ref_rad_s)
-    bt = p.bias_tau_s
+    bt = p.bias_tau_s if p.use_mag else p.bias_tau_6d_s
     v[_P_KI] = 0.0 if bt is None or bt == math.inf else 1.0 / float(bt)
     v[_P_BCLIP] = float(p.bias_clip_rad_s)
     v[_P_RG] = float(p.rest_gyro_rad_s)
@@ -440,6 +478,25 @@ def _gains(p, dt):
 
 
 @jitable
+def _gain_poly(p, x, gw):
+    """Fill ``gw`` (27) with the quadratic ``g0 + d·(g1 + d·g2)`` (``d = dt − x``) of each of
+    :func:`_gains`'s nine values, through their exact values at ``x`` and ``x·(1 ± h)``."""
+    h = _DT_TOL * x
+    lo = _gains(p, x - h)
+    mid = _gains(p, x)
+    hi = _gains(p, x + h)
+    for j in range(9):
+        gw[3 * j] = mid[j]
+        gw[3 * j + 1] = (hi[j] - lo[j]) / (2.0 * h)
+        gw[3 * j + 2] = (hi[j] - 2.0 * mid[j] + lo[j]) / (2.0 * h * h)
+
+
+@jitable
+def _gain(gw, j, d):
+    return gw[3 * j] + d * (gw[3 * j + 1] + d * gw[3 * j + 2])
+
+
+@jitable
 def _finite3(x, y, z):
     return math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
 
@@ -498,6 +555,7 @@ def _rest_step(st, cnt, p, dt, f_rest, f_rb, gx, gy, gz, ax, ay, az, an2, bx, by
         and abs(st[_GLP + 2]) < b_clip
     )
     st[_REST_T] = st[_REST_T] + dt if still else 0.0
+    v = _bias_variance_step(st, p, dt)
     if st[_REST_T] < p[_P_RMIN]:
         return False, bx, by, bz
     cnt[10] += 1
@@ -506,9 +564,14 @@ def _rest_step(st, cnt, p, dt, f_rest, f_rb, gx, gy, gz, ax, ay, az, an2, bx, by
         by = st[_GLP + 1]
         bz = st[_GLP + 2]
         st[_BOK] = 1.0
-    bx = bx + f_rb * (gx - bx)
-    by = by + f_rb * (gy - by)
-    bz = bz + f_rb * (gz - bz)
+    # VQF's rest update: the low-passed gyro measures the bias (variance σ_rest²), with
+    # the Kalman gain of the bias covariance, which falls as the rest goes on: the bias
+    # averages the whole rest, and the onset of motion at its end moves it little
+    s2 = _BIAS_SIGMA_REST * _BIAS_SIGMA_REST
+    w = s2 * s2 / v + s2
+    bx, by, bz = _bias_kalman(st, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, w, w, w,
+                              st[_GLP] - bx, st[_GLP + 1] - by, st[_GLP + 2] - bz, b_clip,
+                              bx, by, bz)  # fmt: skip
     if p[_P_GFIX] == 0.0:  # refine gravity, within the accepted band only
         an = math.sqrt(an2)
         if abs(an / gref - 1.0) <= p[_P_RA]:
@@ -638,7 +701,7 @@ def _tilt_correction(ix, iy, iz, kx, ky, kz, yx, yy, yz, want_angle):
     q = 1.0 / sn
     nix, niy, niz = rodrigues(q * cx, q * cy, q * cz, c, sn, 1.0 - c, ix, iy, iz)
     if want_angle:
-        q = math.atan2(sn, c) / sn
+        q = atan2_small(sn, c) / sn
         return q * cx, q * cy, q * cz, nix, niy, niz, k1x, k1y, k1z
     return 0.0, 0.0, 0.0, nix, niy, niz, k1x, k1y, k1z
 
@@ -736,7 +799,7 @@ def _heading_error(mx, my, mz, mn2, ix, iy, iz, kx, ky, kz):
     cx = iy * hz - iz * hy
     cy = iz * hx - ix * hz
     cz = ix * hy - iy * hx
-    em = math.atan2(cx * kx + cy * ky + cz * kz, ix * hx + iy * hy + iz * hz)
+    em = atan2_small(cx * kx + cy * ky + cz * kz, ix * hx + iy * hy + iz * hz)
     return True, mnorm, -math.asin(sk), em
 
 
@@ -765,24 +828,179 @@ def _heading_step(st, cnt, p, dt, fm0, f_mlp, f_mref, mx, my, mz, mn2, rate2, ix
 
 
 @jitable
-def _motion_bias(p, dt, bx, by, bz, rx, ry, rz):
-    """Bias in motion: an excess bias ``β − b`` turns the estimate by ``−(β − b)·dt``, so
-    the correction rate ``r/dt`` that undoes it converges to ``β − b``: the bias follows
-    it (rate clipped per axis, bias clipped per axis)."""
+def _bias_variance_step(st, p, dt):
+    """VQF's bias covariance growth, once per step: each diagonal element of ``P`` grows by
+    ``v = σ_m²·dt/T`` (up to ``σ_init²``; ``T`` = ``bias_tau_s``, or VQF's 100 s when the
+    motion estimate is off): the bias learnt at rest ages. Returns ``v``."""
     ki = p[_P_KI]
-    lim = p[_P_BCLIP]
-    rl = lim * dt
-    bx = bx + ki * min(rl, max(-rl, rx))
-    by = by + ki * min(rl, max(-rl, ry))
-    bz = bz + ki * min(rl, max(-rl, rz))
+    if not ki > 0.0:
+        ki = 1.0 / _BIAS_FORGET_S
+    v = _BIAS_SIGMA_MOTION * _BIAS_SIGMA_MOTION * dt * ki
+    p0 = _BIAS_SIGMA_INIT * _BIAS_SIGMA_INIT
+    for d in (_BP, _BP + 4, _BP + 8):
+        if st[d] < p0:
+            st[d] = st[d] + v
+    return v
+
+
+@jitable
+def _bias_kalman(st, h00, h01, h02, h10, h11, h12, h20, h21, h22, w0, w1, w2, e0, e1, e2, lim,
+                 bx, by, bz):  # fmt: skip
+    """VQF's bias Kalman update ``K = P Hᵀ (W + H P Hᵀ)⁻¹``, ``b ← b + K e``,
+    ``P ← P − K H P`` for the measurement matrix ``H`` (row-major ``h``), the measurement
+    variances ``W = diag(w)`` and the error ``e`` (clipped to ``±lim`` per axis, as is the
+    bias). ``P`` (symmetric) is ``st[_BP : _BP + 9]``."""
+    p00 = st[_BP]
+    p01 = st[_BP + 1]
+    p02 = st[_BP + 2]
+    p11 = st[_BP + 4]
+    p12 = st[_BP + 5]
+    p22 = st[_BP + 8]
+    # Q = H P
+    q00 = h00 * p00 + h01 * p01 + h02 * p02
+    q01 = h00 * p01 + h01 * p11 + h02 * p12
+    q02 = h00 * p02 + h01 * p12 + h02 * p22
+    q10 = h10 * p00 + h11 * p01 + h12 * p02
+    q11 = h10 * p01 + h11 * p11 + h12 * p12
+    q12 = h10 * p02 + h11 * p12 + h12 * p22
+    q20 = h20 * p00 + h21 * p01 + h22 * p02
+    q21 = h20 * p01 + h21 * p11 + h22 * p12
+    q22 = h20 * p02 + h21 * p12 + h22 * p22
+    # S = Q Hᵀ + W (symmetric), and its adjugate
+    s00 = q00 * h00 + q01 * h01 + q02 * h02 + w0
+    s01 = q00 * h10 + q01 * h11 + q02 * h12
+    s02 = q00 * h20 + q01 * h21 + q02 * h22
+    s11 = q10 * h10 + q11 * h11 + q12 * h12 + w1
+    s12 = q10 * h20 + q11 * h21 + q12 * h22
+    s22 = q20 * h20 + q21 * h21 + q22 * h22 + w2
+    c00 = s11 * s22 - s12 * s12
+    c01 = s02 * s12 - s01 * s22
+    c02 = s01 * s12 - s02 * s11
+    c11 = s00 * s22 - s02 * s02
+    c12 = s01 * s02 - s00 * s12
+    c22 = s00 * s11 - s01 * s01
+    det = s00 * c00 + s01 * c01 + s02 * c02
+    if not (det > 0.0 and math.isfinite(det)):
+        return bx, by, bz
+    z = 1.0 / det
+    e0 = min(lim, max(-lim, e0))
+    e1 = min(lim, max(-lim, e1))
+    e2 = min(lim, max(-lim, e2))
+    # b += Qᵀ S⁻¹ e
+    u0 = z * (c00 * e0 + c01 * e1 + c02 * e2)
+    u1 = z * (c01 * e0 + c11 * e1 + c12 * e2)
+    u2 = z * (c02 * e0 + c12 * e1 + c22 * e2)
+    bx = bx + q00 * u0 + q10 * u1 + q20 * u2
+    by = by + q01 * u0 + q11 * u1 + q21 * u2
+    bz = bz + q02 * u0 + q12 * u1 + q22 * u2
+    # P -= Qᵀ S⁻¹ Q (column c of S⁻¹ Q: a)
+    a00 = z * (c00 * q00 + c01 * q10 + c02 * q20)
+    a10 = z * (c01 * q00 + c11 * q10 + c12 * q20)
+    a20 = z * (c02 * q00 + c12 * q10 + c22 * q20)
+    a01 = z * (c00 * q01 + c01 * q11 + c02 * q21)
+    a11 = z * (c01 * q01 + c11 * q11 + c12 * q21)
+    a21 = z * (c02 * q01 + c12 * q11 + c22 * q21)
+    a02 = z * (c00 * q02 + c01 * q12 + c02 * q22)
+    a12 = z * (c01 * q02 + c11 * q12 + c12 * q22)
+    a22 = z * (c02 * q02 + c12 * q12 + c22 * q22)
+    p00 = p00 - (q00 * a00 + q10 * a10 + q20 * a20)
+    p01 = p01 - (q00 * a01 + q10 * a11 + q20 * a21)
+    p02 = p02 - (q00 * a02 + q10 * a12 + q20 * a22)
+    p11 = p11 - (q01 * a01 + q11 * a11 + q21 * a21)
+    p12 = p12 - (q01 * a02 + q11 * a12 + q21 * a22)
+    p22 = p22 - (q02 * a02 + q12 * a12 + q22 * a22)
+    st[_BP] = p00
+    st[_BP + 1] = p01
+    st[_BP + 2] = p02
+    st[_BP + 3] = p01
+    st[_BP + 4] = p11
+    st[_BP + 5] = p12
+    st[_BP + 6] = p02
+    st[_BP + 7] = p12
+    st[_BP + 8] = p22
     return min(lim, max(-lim, bx)), min(lim, max(-lim, by)), min(lim, max(-lim, bz))
+
+
+@jitable
+def _lp1(st, i0, i1, x, b0, a1, a2, mode, f):
+    """One element of a strapdown-frame low-pass with :func:`_accel_lowpass`'s start-up
+    (``mode`` 0: running mean with fraction ``f``; 1: its last step, then the
+    Butterworth's steady state; 2: the Butterworth). Returns the output."""
+    if mode == 2:
+        y = b0 * x + st[i0]
+        st[i0] = 2.0 * b0 * x - a1 * y + st[i1]
+        st[i1] = b0 * x - a2 * y
+        return y
+    y = st[i0] + f * (x - st[i0])
+    if mode == 1:
+        st[i0] = (1.0 - b0) * y
+        st[i1] = (b0 - a2) * y
+    else:
+        st[i0] = y
+    return y
+
+
+@jitable
+def _lp_mode(st, p, dt):
+    """``(mode, f)`` of :func:`_lp1` for this step, as :func:`_accel_lowpass` will run."""
+    if st[_LP_ON] != 0.0:
+        return 2, 0.0
+    f = dt / st[_T_SINCE] if st[_T_SINCE] > dt else 1.0
+    return (1 if st[_T_SINCE] >= p[_P_TA] else 0), f
+
+
+@jitable
+def _rotation_lowpass(st, b0, a1, a2, mode, f, ix, iy, iz, jx, jy, jz, kx, ky, kz, bx, by,
+                      bz):  # fmt: skip
+    """VQF's low-passes of the rotation ``R`` (body to world: rows I, J, K) and of the
+    horizontal part of ``R·b``, with the accelerometer's filter: the motion measurement
+    sees the bias through them (:func:`_motion_bias`)."""
+    y = _RLY
+    st[y] = _lp1(st, _RL0, _RL1, ix, b0, a1, a2, mode, f)
+    st[y + 1] = _lp1(st, _RL0 + 1, _RL1 + 1, iy, b0, a1, a2, mode, f)
+    st[y + 2] = _lp1(st, _RL0 + 2, _RL1 + 2, iz, b0, a1, a2, mode, f)
+    st[y + 3] = _lp1(st, _RL0 + 3, _RL1 + 3, jx, b0, a1, a2, mode, f)
+    st[y + 4] = _lp1(st, _RL0 + 4, _RL1 + 4, jy, b0, a1, a2, mode, f)
+    st[y + 5] = _lp1(st, _RL0 + 5, _RL1 + 5, jz, b0, a1, a2, mode, f)
+    st[y + 6] = _lp1(st, _RL0 + 6, _RL1 + 6, kx, b0, a1, a2, mode, f)
+    st[y + 7] = _lp1(st, _RL0 + 7, _RL1 + 7, ky, b0, a1, a2, mode, f)
+    st[y + 8] = _lp1(st, _RL0 + 8, _RL1 + 8, kz, b0, a1, a2, mode, f)
+    st[y + 9] = _lp1(st, _RL0 + 9, _RL1 + 9, ix * bx + iy * by + iz * bz, b0, a1, a2, mode, f)
+    st[y + 10] = _lp1(st, _RL0 + 10, _RL1 + 10, jx * bx + jy * by + jz * bz, b0, a1, a2, mode,
+                      f)  # fmt: skip
+
+
+@jitable
+def _motion_bias(st, p, dt, bx, by, bz, rx, ry, rz, ix, iy, iz, jx, jy, jz):
+    """Bias in motion, VQF's way: an excess bias ``β − b`` turns the estimate by
+    ``−(β − b)·dt``, so the correction rate ``r/dt`` that undoes it measures it, but as
+    the accelerometer low-pass saw it: in world axes, ``R·r/dt + LP(R·b) ≈ LP(R)·β``
+    (the vertical part, which the accelerometer cannot see, weighs
+    ``_BIAS_VERTICAL_FACTOR``). A Kalman update with ``H = LP(R)`` follows it: where the
+    body turns within the filter's time constant, ``LP(R)`` shrinks and the bias is not
+    pulled by a direction the filter did not see. The gain is ``dt/bias_tau_s`` in long
+    motion, about ten times lower after a rest, growing as the bias learnt at rest ages
+    (:func:`_bias_variance_step`). Rate and bias clipped per axis."""
+    s2 = _BIAS_SIGMA_MOTION * _BIAS_SIGMA_MOTION
+    v = s2 * dt * p[_P_KI]
+    w = s2 * s2 / v + s2
+    y = _RLY
+    q = 1.0 / dt
+    e0 = q * (ix * rx + iy * ry + iz * rz) + st[y + 9] - (st[y] * bx + st[y + 1] * by
+                                                          + st[y + 2] * bz)  # fmt: skip
+    e1 = q * (jx * rx + jy * ry + jz * rz) + st[y + 10] - (st[y + 3] * bx + st[y + 4] * by
+                                                           + st[y + 5] * bz)  # fmt: skip
+    e2 = -(st[y + 6] * bx + st[y + 7] * by + st[y + 8] * bz)
+    return _bias_kalman(st, st[y], st[y + 1], st[y + 2], st[y + 3], st[y + 4], st[y + 5],
+                        st[y + 6], st[y + 7], st[y + 8], w, w, w / _BIAS_VERTICAL_FACTOR,
+                        e0, e1, e2, p[_P_BCLIP], bx, by, bz)  # fmt: skip
 
 
 # --------------------------------------------------------------------------- kernel
 
 
-def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa_out, wm_out,
-                 rest_out):  # fmt: skip
+def _robust_loop(t, g, gscale, a, m, start, n, st, pt, cnt, p, gw, gap_ns, out, bias_out,
+                 wa_out, wm_out, rest_out):  # fmt: skip
     """The robust recursion, one sample at a time: rest and bias at rest, gyro
     prediction, accelerometer low-pass and inclination correction, magnetometer
     disturbance test and heading correction, bias in motion, re-orthonormalisation,
@@ -794,6 +1012,7 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
     ([prev_t_ns]) and ``cnt`` (counters) are updated in place.
     """
     use_mag = p[_P_MAG] != 0.0
+    diag = len(wa_out) > 0  # the diagnostics are written only when asked for
     gated = p[_P_AACC] >= 0.0
     ki = p[_P_KI]
     ix = st[0]
@@ -806,16 +1025,16 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
     by = st[7]
     bz = st[8]
     tp = pt[0]
-    b0, a1, a2, fm0, f_rest, f_rb, f_mlp, f_mref, f_gate = _gains(p, st[_DTC])
+    _gain_poly(p, st[_DTC], gw)
     for i in range(start, n):
         b3 = 3 * i
         ti = t[i]
         dns = ti - tp
         tp = ti
         dt, gyro_step = _time_step(dns, gap_ns, st, cnt)
-        gx = g[b3]
-        gy = g[b3 + 1]
-        gz = g[b3 + 2]
+        gx = g[b3] * gscale
+        gy = g[b3 + 1] * gscale
+        gz = g[b3 + 2] * gscale
         gyro_ok = _finite3(gx, gy, gz)
         if not gyro_ok:
             cnt[3] += 1
@@ -826,21 +1045,38 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
         acc_ok = an2 > 0.0 and math.isfinite(an2)
         if not acc_ok:
             cnt[1] += 1
-        mx = m[b3]
-        my = m[b3 + 1]
-        mz = m[b3 + 2]
-        mn2 = mx * mx + my * my + mz * mz
+        mx = 0.0
+        my = 0.0
+        mz = 0.0
+        mn2 = 0.0
+        if use_mag:
+            mx = m[b3]
+            my = m[b3 + 1]
+            mz = m[b3 + 2]
+            mn2 = mx * mx + my * my + mz * mz
         mag_ok = use_mag and mn2 > 0.0 and math.isfinite(mn2)
         wa = 0.0
         wm = 0.0
         at_rest = False
         if dt > 0.0:
+            # the gains for this dt (their fit's centre is state: split-proof; the
+            # bilinear transform holds for dt well below 2·tau_acc)
+            x = min(dt, p[_P_TA])
             dtc = st[_DTC]
-            if abs(dt - dtc) > _DT_TOL * dtc:  # the gains, for dt to 1 % (state: split-proof)
-                # (the bilinear transform holds for dt well below 2·tau_acc)
-                dtc = min(dt, p[_P_TA])
-                st[_DTC] = dtc
-                b0, a1, a2, fm0, f_rest, f_rb, f_mlp, f_mref, f_gate = _gains(p, dtc)
+            if abs(x - dtc) > _DT_TOL * dtc:
+                dtc = x
+                st[_DTC] = x
+                _gain_poly(p, x, gw)
+            d = x - dtc
+            b0 = _gain(gw, 0, d)
+            a1 = _gain(gw, 1, d)
+            a2 = _gain(gw, 2, d)
+            fm0 = _gain(gw, 3, d)
+            f_rest = _gain(gw, 4, d)
+            f_rb = _gain(gw, 5, d)
+            f_mlp = _gain(gw, 6, d)
+            f_mref = _gain(gw, 7, d)
+            f_gate = _gain(gw, 8, d)
             st[_T_SINCE] = st[_T_SINCE] + dt
             if gyro_ok and acc_ok:
                 at_rest, bx, by, bz = _rest_step(st, cnt, p, dt, f_rest, f_rb, gx, gy, gz,
@@ -854,10 +1090,27 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
             rx = 0.0
             ry = 0.0
             rz = 0.0
+            # (the frame after it, rows I and J of R, for the motion bias estimate)
+            jx = 0.0
+            jy = 0.0
+            jz = 0.0
+            cix = ix
+            ciy = iy
+            ciz = iz
             if acc_ok:
+                mode, f_lp = _lp_mode(st, p, dt)
                 wa, rx, ry, rz, ix, iy, iz, kx, ky, kz = _inclination_step(
                     st, cnt, p, dt, b0, a1, a2, f_gate, ax, ay, az, ix, iy, iz, kx, ky, kz
                 )
+                if ki > 0.0:
+                    cix = ix
+                    ciy = iy
+                    ciz = iz
+                    jx = ky * iz - kz * iy
+                    jy = kz * ix - kx * iz
+                    jz = kx * iy - ky * ix
+                    _rotation_lowpass(st, b0, a1, a2, mode, f_lp, ix, iy, iz, jx, jy, jz, kx,
+                                      ky, kz, bx, by, bz)  # fmt: skip
             # heading: magnetometer, disturbance rejected
             if mag_ok:
                 rate2 = math.inf
@@ -867,8 +1120,9 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
                                                        mx, my, mz, mn2, rate2,
                                                        ix, iy, iz, kx, ky, kz)  # fmt: skip
             # bias in motion, after the start-up
-            if ki > 0.0 and gyro_ok and not at_rest and st[_LP_ON] != 0.0:
-                bx, by, bz = _motion_bias(p, dt, bx, by, bz, rx, ry, rz)
+            if ki > 0.0 and acc_ok and gyro_ok and not at_rest and st[_LP_ON] != 0.0:
+                bx, by, bz = _motion_bias(st, p, dt, bx, by, bz, rx, ry, rz, cix, ciy, ciz,
+                                         jx, jy, jz)  # fmt: skip
             ok, ix, iy, iz, kx, ky, kz = orthonormalise(ix, iy, iz, kx, ky, kz)
             if not ok:  # cannot happen on finite data; keep the last good frame
                 cnt[6] += 1
@@ -889,12 +1143,13 @@ def _robust_loop(t, g, a, m, start, n, st, pt, cnt, p, gap_ns, out, bias_out, wa
         cnt[0] += 1
         write_dcm(out, 9 * i, ix, iy, iz, ky * iz - kz * iy, kz * ix - kx * iz,
                   kx * iy - ky * ix, kx, ky, kz)  # fmt: skip
-        bias_out[b3] = bx
-        bias_out[b3 + 1] = by
-        bias_out[b3 + 2] = bz
-        wa_out[i] = wa
-        wm_out[i] = wm
-        rest_out[i] = 1.0 if at_rest else 0.0
+        if diag:
+            bias_out[b3] = bx
+            bias_out[b3 + 1] = by
+            bias_out[b3 + 2] = bz
+            wa_out[i] = wa
+            wm_out[i] = wm
+            rest_out[i] = 1.0 if at_rest else 0.0
     st[6] = bx
     st[7] = by
     st[8] = bz
@@ -949,6 +1204,13 @@ def _seed_vector(state: RobustState, dcm0: np.ndarray, params: RobustParams, acc
     v[_S0 : _S0 + 3] = v[_G_REF] * dcm0[:, 2]  # the accel filters start at DCM0's up
     v[_S2 : _S2 + 3] = v[_S0 : _S0 + 3]
     v[_DTC] = 1e-3  # replaced by the first time step
+    p0 = _BIAS_SIGMA_INIT * _BIAS_SIGMA_INIT
+    v[_BP] = p0
+    v[_BP + 4] = p0
+    v[_BP + 8] = p0
+    rows = dcm0.T.reshape(-1)  # R = DCM0ᵀ (rows I, J, K); R·b = 0 for b = 0
+    v[_RL0 : _RL0 + 9] = rows
+    v[_RLY : _RLY + 9] = rows
     return v
 
 
@@ -1008,14 +1270,12 @@ def propagate_robust(
     n = len(t)
     if mag is None:
         params = params.replace(use_mag=False)
-        mag = np.full((n, 3), np.nan)
     g = _as_vectors(gyro, n, "gyro")
     if gyro_unit not in _GYRO_SCALE:
         raise ValueError(f"gyro_unit must be 'rad/s' or 'deg/s', got {gyro_unit!r}")
-    if gyro_unit != "rad/s":
-        g = np.ascontiguousarray(g * _GYRO_SCALE[gyro_unit])
+    gscale = _GYRO_SCALE[gyro_unit]  # applied in the kernel (the same IEEE product)
     a = _as_vectors(accel, n, "accel")
-    m = _as_vectors(mag, n, "mag")
+    m = None if mag is None else _as_vectors(mag, n, "mag")
     if params.max_gap_s is None:
         gap_ns = int(_INT64_MAX)
     else:
@@ -1024,10 +1284,12 @@ def propagate_robust(
 
     new = state.copy()
     out = np.full((n, 3, 3), np.nan)
-    bias = np.full((n, 3), np.nan)
-    wa = np.full(n, np.nan)
-    wm = np.full(n, np.nan)
-    rest = np.zeros(n)
+    # the per-row diagnostics are filled only when asked for (empty: not written)
+    nd = n if diagnostics else 0
+    bias = np.full((nd, 3), np.nan)
+    wa = np.full(nd, np.nan)
+    wm = np.full(nd, np.nan)
+    rest = np.zeros(nd)
     start = 0
     if not new.initialised:
         start = _initialise(new, t, a, m, params, seed, out)
@@ -1036,12 +1298,13 @@ def propagate_robust(
         pt = np.array([new.prev_t_ns], dtype=np.int64)
         cnt = np.array([new.counters.get(k, 0) for k in COUNTER_NAMES], dtype=np.int64)
         pv = np.array(_param_vector(params), dtype=np.float64)
+        mk = m.reshape(-1) if (params.use_mag and m is not None) else np.empty(0)
         if which == "numba":
             flat = out.reshape(-1)
             bflat = bias.reshape(-1)
             _jit(_robust_loop)(
-                t, g.reshape(-1), a.reshape(-1), m.reshape(-1), start, n, st, pt, cnt, pv,
-                gap_ns, flat, bflat, wa, wm, rest,
+                t, g.reshape(-1), gscale, a.reshape(-1), mk, start, n, st, pt, cnt, pv,
+                np.zeros(27), gap_ns, flat, bflat, wa, wm, rest,
             )  # fmt: skip
         else:
             stl = st.tolist()
@@ -1053,12 +1316,12 @@ def propagate_robust(
             wml = wm.tolist()
             rl = rest.tolist()
             _robust_loop(
-                t.tolist(), g.reshape(-1).tolist(), a.reshape(-1).tolist(),
-                m.reshape(-1).tolist(), start, n, stl, ptl, cntl, pv.tolist(), gap_ns, flat,
-                bflat, wal, wml, rl,
+                t.tolist(), g.reshape(-1).tolist(), gscale, a.reshape(-1).tolist(),
+                mk.tolist(), start, n, stl, ptl, cntl, pv.tolist(), [0.0] * 27, gap_ns,
+                flat, bflat, wal, wml, rl,
             )  # fmt: skip
             out = np.array(flat, dtype=np.float64).reshape(n, 3, 3)
-            bias = np.array(bflat, dtype=np.float64).reshape(n, 3)
+            bias = np.array(bflat, dtype=np.float64).reshape(nd, 3)
             wa = np.array(wal, dtype=np.float64)
             wm = np.array(wml, dtype=np.float64)
             rest = np.array(rl, dtype=np.float64)
@@ -1108,7 +1371,7 @@ def _initialise(new: RobustState, t, a, m, params: RobustParams, seed, out) -> i
         stop = n if k is None else k + 1
     # norm statistics of the window, sample by sample in stream order (split invariant)
     alist = a[:stop].tolist()
-    mlist = m[:stop].tolist()
+    mlist = [(math.nan,) * 3] * stop if m is None else m[:stop].tolist()
     for i in range(stop):
         an = _vec_norm(alist[i])
         if an is not None:

@@ -207,8 +207,8 @@ def test_rate_independent_time_constant():
     low-pass (cut-off ``√2/τ`` rad/s, damping ``1/√2``): at ``t = τ`` the error is
     ``10°·e⁻¹·(cos 1 + sin 1)``, at 50 Hz as at 400 Hz, with or without the
     magnetometer (where the tilted start also disturbs the heading, alike at both
-    rates)."""
-    p = RobustParams(bias_tau_s=None)
+    rates). The motion bias estimate is off: it would read the decaying error as a bias."""
+    p = RobustParams(bias_tau_s=None, bias_tau_6d_s=None)
     errs = {}
     for rate in (50.0, 400.0):
         for use_mag in (False, True):
