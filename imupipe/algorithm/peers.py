@@ -136,8 +136,8 @@ class VQFStream:
             if not (dt > 0).all():
                 raise ValueError("VQFStream: t_ns must be strictly increasing")
             self.ts = float(np.median(dt)) / 1e9
-        kwargs = {"params": self.params} if self.params else {}
-        self._filter = self._vqf_mod.VQF(self.ts, **kwargs)
+        # vqf.VQF takes its parameters as keyword arguments (there is no params=)
+        self._filter = self._vqf_mod.VQF(self.ts, **self.params)
 
     def update(self, t_ns, gyro, accel, mag=None) -> np.ndarray:
         """Process one batch; returns its ``(n, 3, 3)`` NWU DCMs."""

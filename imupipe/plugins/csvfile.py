@@ -187,6 +187,8 @@ class CsvSource(Source):
                     if unterminated:
                         parts = self._last_line(parser, data, first)
                     else:
+                        # a file without a length hint (.csv.gz) switches once it is long
+                        compiled = compiled or self._compiled(seen=self.rows)
                         parts = parser.parse_block(data, first, lines, compiled=compiled)
                 for cols, present, line, table in parts:
                     n = len(cols[0]) if cols else 0
@@ -233,10 +235,11 @@ class CsvSource(Source):
                 self.rows += len(lines)
                 yield self._to_batch(layout, cols, present, first)
 
-    def _compiled(self) -> bool:
-        """Parse with the numba kernel? Only for a long file: numba's start-up costs more
-        than it saves on a short one (the same rule as the DCM stages' ``backend: auto``)."""
-        return auto_backend(expected=self._samples_hint()) == "numba"
+    def _compiled(self, seen: int = 0) -> bool:
+        """Parse with the numba kernel? Only for a long file (by its size, or the ``seen``
+        rows so far): numba's start-up costs more than it saves on a short one (the same
+        rule as the DCM stages' ``backend: auto``)."""
+        return auto_backend(expected=self._samples_hint(), seen=seen) == "numba"
 
     def _last_line(self, parser: ChunkParser, data: bytes, first: int):
         """The text after the last newline: a cut-off line if it does not parse."""

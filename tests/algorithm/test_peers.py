@@ -117,6 +117,28 @@ def test_vqf_stream_split_invariant():
 
 
 @needs_vqf
+def test_vqf_stream_parameters_reach_vqf():
+    """Parameters are VQF's keyword arguments; the stream equals the offline run with them."""
+    import vqf
+
+    from imupipe.algorithm import peers
+    from imupipe.algorithm.peers import VQFStream, vqf_dcm
+
+    t, g, a, m, _ = synth((5, 10, 30), seconds=5, omega=(0.3, -0.2, 0.5))
+    params = {"tauAcc": 0.5, "magDistRejectionEnabled": False}
+    s = VQFStream(params=params)
+    got = s.update(t, g, a, m)
+    assert s._filter.params["tauAcc"] == 0.5
+    assert isinstance(s._filter, vqf.VQF)
+    ts = float(np.median(np.diff(t))) / 1e9
+    ref = vqf.VQF(ts, **params).updateBatch(
+        *(np.ascontiguousarray(x, dtype=np.float64) for x in (g, a, m))
+    )
+    np.testing.assert_array_equal(got, peers.dcm_nwu_from_quat_enu(ref["quat9D"]))
+    assert not np.array_equal(got, vqf_dcm(t, g, a, m))
+
+
+@needs_vqf
 def test_vqf_6d_has_a_good_inclination():
     from imupipe.algorithm.peers import vqf_dcm
 
