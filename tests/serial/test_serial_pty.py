@@ -224,19 +224,31 @@ def test_count_ends_cleanly(sh):
 
 
 def test_duration_ends_cleanly_in_real_time(sh):
-    rec = sh.raw_records(1000)  # 20 s of data at 50 Hz, sent at 10x: 2 s
-    with PtyEmulator(rec, "raw", speed=10.0) as emu:
+    rec = sh.raw_records(1000)  # 20 s of data at 50 Hz, sent in real time
+    with PtyEmulator(rec, "raw", speed=1.0) as emu:
         reader = SerialReader(emu.path, 115200, "raw", duration=0.5)
         t0 = time.monotonic()
         chunks = list(reader)
         elapsed = time.monotonic() - t0
     c = SampleChunk.concat(chunks)
-    # it ran at least the duration and stopped before the recording ended (an upper
+    # it ran at least the duration and stopped long before the recording ended (an upper
     # bound on the time would fail on a busy machine: speed is not what this tests)
     assert elapsed >= 0.45
     assert 1 <= len(c) < 1000
     assert _raw_index(c).tolist() == list(range(len(c)))
-    assert all(len(ch) for ch in chunks) and len(chunks) >= 5  # bounded chunks (<= 50 ms)
+    assert all(len(ch) for ch in chunks)
+
+
+def test_chunks_are_bounded_by_max_chunk(sh):
+    rec = sh.raw_records(500)
+    with PtyEmulator(rec, "raw", speed=None) as emu:  # as fast as the pty takes it
+        reader = SerialReader(emu.path, 115200, "raw", count=300, max_chunk=40, read_size=64)
+        chunks = list(reader)
+    # a chunk is handed out once it holds max_chunk samples: at most one read (64 bytes,
+    # so fewer than 64 samples) past that, whatever the timing
+    assert sum(len(ch) for ch in chunks) == 300
+    assert all(1 <= len(ch) < 40 + 64 for ch in chunks)
+    assert _raw_index(SampleChunk.concat(chunks)).tolist() == list(range(300))
 
 
 def test_stop_from_another_thread(sh):
