@@ -81,7 +81,7 @@ class Executor:
                 node.ctx.expected_samples = expected
             for node_id, sink in self.graph.sinks().items():
                 self._call(node_id, sink.open)
-            report.samples = self._pump()
+            self._pump(report)
         except KeyboardInterrupt:
             report.interrupted = True
         except BaseException as exc:
@@ -104,12 +104,14 @@ class Executor:
             raise failure
         return report
 
-    def _pump(self) -> int:
+    def _pump(self, report: RunReport) -> None:
+        """Pull every source to its end, pushing each batch down the graph; counts the
+        samples in ``report`` as they go (so a run that fails or is interrupted reports
+        what it read)."""
         streams: dict[str, Iterator[Batch]] = {
             node_id: iter(self._call(node_id, src.batches, self.batch_size))
             for node_id, src in self.graph.sources().items()
         }
-        total = 0
         while streams:
             for node_id in list(streams):
                 try:
@@ -120,11 +122,10 @@ class Executor:
                     continue
                 self._check(node_id, batch)
                 if len(batch):
-                    total += len(batch)
+                    report.samples += len(batch)
                     if self.progress is not None:
                         self.progress.advance(len(batch))
                     self._push(node_id, batch)
-        return total
 
     def _push(self, from_id: str, batch: Batch) -> None:
         for child_id in self.graph.children[from_id]:

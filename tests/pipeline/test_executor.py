@@ -93,6 +93,8 @@ def test_node_error_names_the_node_and_closes_sinks(tmp_path):
     assert graph.nodes["out"].stats()["kept_in"] == str(kept)
     lines = kept.read_text().splitlines()
     assert len(lines) == 1 + 100
+    # the report still counts what was read before the failure (the run summary shows it)
+    assert info.value.report.samples == 200
 
 
 def test_a_failed_run_never_replaces_the_earlier_output(tmp_path):
