@@ -23,6 +23,7 @@ from __future__ import annotations
 import fnmatch
 import heapq
 import logging
+from abc import ABC, abstractmethod
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,15 +80,18 @@ def _norm(name: str) -> str:
 # ------------------------------------------------------------------------- sources
 
 
-class _Source:
+class _Source(ABC):
+    """A log opened for copying: its topics, and their raw messages (one subclass per
+    container: ROS 1 bag, ROS 2 bag folder, MCAP)."""
+
     topics: dict[str, SourceTopic]
     custom: dict[str, str] = {}  # ROS 2 custom_data (imupipe's stream metadata)
 
+    @abstractmethod
     def messages(self, keep: set[str], lo: int | None, hi: int | None) -> Iterator:
         """(topic, log_time, publish_time, bytes) in log-time order."""
-        raise NotImplementedError
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - optional hook: most sources hold no handle
         pass
 
 

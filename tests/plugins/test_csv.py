@@ -363,7 +363,7 @@ def test_the_writer_starts_the_write_back_as_it_goes(tmp_path, monkeypatch):
     from imupipe.plugins.csvfile import AtomicFile
 
     if not hasattr(os, "posix_fadvise"):
-        pytest.skip("no posix_fadvise here")
+        pytest.skip("os.posix_fadvise exists only on Linux and some Unixes; elsewhere the writer has no write-back hint to give")
     calls = []
     real = os.posix_fadvise
     monkeypatch.setattr(os, "posix_fadvise", lambda *a: (calls.append(a[1:3]), real(*a))[1])
