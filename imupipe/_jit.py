@@ -7,8 +7,8 @@ other layer (it imports nothing of imupipe), so the formats and the engine need 
 import the thesis module to reach it.
 
 The one line that decides when a run starts numba is :data:`AUTO_NUMBA_MIN_SAMPLES`:
-starting numba costs about 1 s (import, cached machine code) and pays off only on
-long streams; both backends give identical numbers.
+starting numba costs about 0.3 s of one core (import 0.2 s, then the cached machine
+code) and pays off only on long streams; both backends give identical numbers.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def resolve_backend(backend: str = "auto") -> str:
 
 #: Under ``backend="auto"``, streams shorter than this many samples run on the Python
 #: kernels unless numba is already running in the process. Starting numba (importing it
-#: and loading the cached machine code: about 1 s and 120 MB of memory) costs more than
+#: and loading the cached machine code: about 0.3 s and 120 MB of memory) costs more than
 #: it saves on a short run; the numbers are identical either way.
 AUTO_NUMBA_MIN_SAMPLES = 50_000
 
@@ -90,6 +90,7 @@ def _jit(func):
     if compiled is None:
         import numba
 
+        _load_cached_code_without_full_refresh()
         _register_jitables()
         opts = {"nogil": True, "error_model": "numpy"}
         try:
@@ -106,6 +107,45 @@ def _jit(func):
                 compiled = numba.njit(**opts)(func)
         _JITTED[func] = compiled
     return compiled
+
+
+_CACHE_LOAD_PATCHED = False
+
+
+def _load_cached_code_without_full_refresh() -> None:
+    """Load a kernel's cached machine code without first building numba's whole typing
+    and lowering context.
+
+    Why: numba's ``Cache.load_overload`` calls ``target_context.refresh()`` before it
+    reads the cache. That refresh imports and registers every implementation numba has
+    (``numba.cpython.*``, ``numba.np.*``, typed containers, cffi with pycparser...), which
+    a cached kernel does not need: its code is already compiled. It cost 0.16 s of the
+    0.25 s first call of a kernel here (``python bench/run.py`` start-up rows; measured
+    with a cached ``format_rows_kernel``: first call 0.249 s → 0.087 s). The runtime (NRT)
+    that compiled code links against is still initialised. A cache miss compiles through
+    ``compile_extra``, which refreshes both contexts itself, so compiling is unchanged.
+
+    Applied once, only where numba's cache has the expected shape (numba ≥ 0.60); on any
+    other shape numba's own behaviour is kept."""
+    global _CACHE_LOAD_PATCHED
+    if _CACHE_LOAD_PATCHED:
+        return
+    _CACHE_LOAD_PATCHED = True
+    try:
+        from numba.core.caching import Cache
+        from numba.core.runtime import rtsys
+    except ImportError:  # pragma: no cover - another numba layout
+        return
+    if not all(hasattr(Cache, a) for a in ("_load_overload", "_guard_against_spurious_io_errors")):
+        return  # pragma: no cover
+
+    def load_overload(self, sig, target_context):
+        rtsys.initialize(target_context)
+        with self._guard_against_spurious_io_errors():
+            return self._load_overload(sig, target_context)
+        return None  # the guard swallowed an I/O error: numba compiles instead
+
+    Cache.load_overload = load_overload
 
 
 def jit_kernel(func):
