@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import threading
 
 __all__ = [
     "AUTO_NUMBA_MIN_SAMPLES",
@@ -59,6 +60,7 @@ def resolve_backend(backend: str = "auto") -> str:
 AUTO_NUMBA_MIN_SAMPLES = 50_000
 
 _JITTED: dict = {}
+_JIT_LOCK = threading.Lock()  # two parser threads may ask for the same kernel at once
 _PENDING: list = []
 _REGISTERED: set = set()
 
@@ -87,25 +89,29 @@ def _jit(func):
     """Compile ``func`` with numba on first use (``cache=True``; no fastmath, so IEEE
     rounding is exactly that of the Python version)."""
     compiled = _JITTED.get(func)
-    if compiled is None:
-        import numba
+    if compiled is not None:
+        return compiled
+    with _JIT_LOCK:
+        compiled = _JITTED.get(func)
+        if compiled is None:
+            import numba
 
-        _load_cached_code_without_full_refresh()
-        _register_jitables()
-        opts = {"nogil": True, "error_model": "numpy"}
-        try:
-            compiled = numba.njit(cache=True, **opts)(func)
-        except RuntimeError:
-            # No writable cache directory: numba tries __pycache__ beside the source and
-            # then the user's cache folder (both read-only, e.g. a system-wide install
-            # run by a user without a home). Cache in the temporary folder instead, or
-            # at worst compile in every process.
+            _load_cached_code_without_full_refresh()
+            _register_jitables()
+            opts = {"nogil": True, "error_model": "numpy"}
             try:
-                numba.config.CACHE_DIR = _tmp_cache_dir()
                 compiled = numba.njit(cache=True, **opts)(func)
-            except (OSError, RuntimeError):
-                compiled = numba.njit(**opts)(func)
-        _JITTED[func] = compiled
+            except RuntimeError:
+                # No writable cache directory: numba tries __pycache__ beside the source and
+                # then the user's cache folder (both read-only, e.g. a system-wide install
+                # run by a user without a home). Cache in the temporary folder instead, or
+                # at worst compile in every process.
+                try:
+                    numba.config.CACHE_DIR = _tmp_cache_dir()
+                    compiled = numba.njit(cache=True, **opts)(func)
+                except (OSError, RuntimeError):
+                    compiled = numba.njit(**opts)(func)
+            _JITTED[func] = compiled
     return compiled
 
 

@@ -174,10 +174,11 @@ class CsvSource(Source):
                 return
             blocks = iter_blocks(fh, 2, name=str(self.path))
             if compiled:  # a long file: read and parse the next blocks on a second core
-                blocks = read_ahead(
-                    (b if b[3] else (b, list(parser.parse_block(*b[:3], compiled=True))))
-                    for b in blocks
-                )
+
+                def parse(b):
+                    return b if b[3] else (b, list(parser.parse_block(*b[:3], compiled=True)))
+
+                blocks = read_ahead(blocks, work=parse, workers=parse_workers())
                 stack.callback(blocks.close)  # the thread stops before the file closes
             for block in blocks:
                 if len(block) == 2:  # parsed by the read-ahead thread
@@ -327,21 +328,46 @@ class CsvSource(Source):
 READ_AHEAD_BLOCKS = 2
 
 
-def read_ahead(items: Iterator, depth: int = READ_AHEAD_BLOCKS) -> Iterator:
-    """``items``, computed on a thread of its own at most ``depth`` items ahead: reading
-    (a system call) and the compiled parser release the GIL, so they overlap the stages
-    on another core. An exception of ``items`` is raised here, at its place in the
-    sequence; closing this generator (an error downstream, Ctrl-C) stops the thread."""
-    q: queue.Queue = queue.Queue(depth)
+def parse_workers() -> int:
+    """Threads that parse a long CSV's blocks: two where this process may use two cores
+    or more (``taskset`` and container limits counted), else one.
+
+    Why two: reading a float CSV is the compiled parser on one thread (0.45 s of a 0.65 s
+    read of 1M rows × 11 columns here); blocks are independent, so a second core halves it.
+    More threads gain nothing on the 2-core machines this was measured on."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on Linux
+        cores = os.cpu_count() or 1
+    return 2 if cores >= 2 else 1
+
+
+def read_ahead(
+    items: Iterator, depth: int = READ_AHEAD_BLOCKS, work=None, workers: int = 1
+) -> Iterator:
+    """``work(item)`` for each of ``items``, in order, computed off the calling thread at
+    most ``depth`` items ahead: ``items`` are drawn on a thread of its own and ``work``
+    runs there (``workers`` 1) or on ``workers`` threads at once. Reading (a system call)
+    and the compiled parsers release the GIL, so they overlap the stages on other cores.
+    An exception of ``items`` or ``work`` is raised here, at its place in the sequence;
+    closing this generator (an error downstream, Ctrl-C) stops the threads."""
+    work = work or (lambda item: item)
+    pool = None
+    if workers > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(workers, "csv parse")
+    q: queue.Queue = queue.Queue(max(depth, workers))
     stop = threading.Event()
     end = object()
 
     def produce() -> None:
         try:
             for item in items:
+                task = pool.submit(work, item) if pool else work(item)
                 while not stop.is_set():
                     try:
-                        q.put((item, None), timeout=0.1)
+                        q.put((task, None), timeout=0.1)
                         break
                     except queue.Full:
                         continue
@@ -355,18 +381,20 @@ def read_ahead(items: Iterator, depth: int = READ_AHEAD_BLOCKS) -> Iterator:
     thread.start()
     try:
         while True:
-            item, exc = q.get()
-            if item is end:
+            task, exc = q.get()
+            if task is end:
                 if exc is not None:
                     raise exc
                 return
-            yield item
+            yield task.result() if pool else task
     finally:
         stop.set()
         with contextlib.suppress(queue.Empty):
             while True:  # let a producer blocked on a full queue see the stop
                 q.get_nowait()
         thread.join()
+        if pool:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 class CsvSinkParams(Params):

@@ -411,6 +411,54 @@ def test_read_ahead_keeps_order_raises_in_place_and_stops_when_closed():
     assert len(produced) <= 5
 
 
+def test_read_ahead_with_two_workers_keeps_order_and_raises_in_place():
+    """``work`` on two threads: results in input order, whichever thread ends first; an
+    exception of ``work`` surfaces at its item, after the items before it; closing stops
+    the feeder and both workers."""
+    import threading
+
+    from imupipe.plugins.csvfile import read_ahead
+
+    release = threading.Event()
+
+    def work(i):
+        if i == 0:
+            release.wait()  # item 0 ends after item 1: the order must still hold
+        if i == 1:
+            release.set()
+        return i * i
+
+    assert list(read_ahead(iter(range(40)), work=work, workers=2)) == [i * i for i in range(40)]
+
+    def fails_at_5(i):
+        if i == 5:
+            raise ValueError("bad block 5")
+        return i
+
+    got = []
+    with pytest.raises(ValueError, match="bad block 5"):
+        for x in read_ahead(iter(range(40)), work=fails_at_5, workers=2):
+            got.append(x)
+    assert got == [0, 1, 2, 3, 4]
+
+    before = threading.active_count()
+    it = read_ahead(iter(range(10**9)), depth=2, work=lambda i: i, workers=2)
+    assert next(it) == 0
+    it.close()
+    assert threading.active_count() == before
+
+
+def test_parse_workers_follow_the_cores_this_process_may_use(monkeypatch):
+    import os
+
+    from imupipe.plugins import csvfile
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    assert csvfile.parse_workers() == 1  # e.g. taskset -c 0: no second parser
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    assert csvfile.parse_workers() == 2
+
+
 @pytest.mark.parametrize("bad_row", [None, 30_000, 69_999])
 def test_a_long_raw_csv_through_the_read_ahead_path(tmp_path, monkeypatch, bad_row):
     """The compiled parser on the read-ahead thread: same bytes as the input, and a bad
