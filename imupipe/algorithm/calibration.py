@@ -27,6 +27,8 @@ __all__ = [
     "MeanOffsetEstimator",
     "apply_axis_sign",
     "apply_matrix",
+    "check_axis_signs",
+    "mag_ref_bad_rows",
     "mag_ref_ok",
     "scale_affine",
     "scale_by",
@@ -35,14 +37,55 @@ __all__ = [
 ]
 
 
+def _fits(r: np.ndarray, other) -> bool:
+    """True if ``r op other`` has ``r``'s shape, so the result may overwrite ``r``."""
+    shape = np.shape(other)
+    return not shape or r.shape[-len(shape) :] == shape
+
+
+_ROWS: dict[tuple[bytes, tuple[int, ...]], np.ndarray] = {}
+
+
+def _per_row(const, x) -> np.ndarray:
+    """``const`` shaped to combine with ``x`` at full speed, same values.
+
+    numpy combines an ``(n, 3)`` array with a ``(3,)`` row through an inner loop of 3
+    elements, about seven times slower than two arrays of one shape. So a row whose
+    entries are equal (bit for bit) becomes that one value, and any other row is repeated
+    to ``x``'s shape (kept for later batches, read-only).
+    """
+    c = np.asarray(const, dtype=np.float64)
+    shape = np.shape(x)
+    if c.ndim != 1 or len(shape) != 2 or shape[1] != len(c) or shape[0] < 2:
+        return c
+    key = (c.tobytes(), shape)
+    if key[0] == key[0][:8] * len(c):
+        return c[0]
+    rows = _ROWS.get(key)
+    if rows is None:
+        if len(_ROWS) >= 64:
+            _ROWS.clear()
+        rows = np.ascontiguousarray(np.broadcast_to(c, shape))
+        rows.flags.writeable = False
+        _ROWS[key] = rows
+    return rows
+
+
+# Each map allocates its result once: numpy casts integer counts to float64 inside the
+# ufunc (exactly as ``np.asarray(raw, float64)`` would, without that copy), and a second
+# step overwrites the first one's result in place.
+
+
 def scale_by(raw, lsb_per_unit) -> np.ndarray:
     """``raw / lsb_per_unit`` (per axis if ``lsb_per_unit`` has 3 entries)."""
-    return np.asarray(raw, dtype=np.float64) / np.asarray(lsb_per_unit, dtype=np.float64)
+    return np.divide(raw, _per_row(lsb_per_unit, raw), dtype=np.float64)
 
 
 def scale_affine(raw, lsb_per_unit, intercept=0.0) -> np.ndarray:
     """``raw / lsb_per_unit + intercept`` (the MPU-6000 temperature: ``/340 + 36.53``)."""
-    return scale_by(raw, lsb_per_unit) + np.asarray(intercept, dtype=np.float64)
+    r = scale_by(raw, lsb_per_unit)
+    icp = _per_row(intercept, r)
+    return np.add(r, icp, out=r if _fits(r, icp) else None, dtype=np.float64)
 
 
 def scale_with_ref(raw, ref, gain) -> np.ndarray:
@@ -50,22 +93,26 @@ def scale_with_ref(raw, ref, gain) -> np.ndarray:
     (HMC5883L: ``ref`` is the self-test reading ``mag_ref``). A zero ``ref`` gives
     inf/NaN, which the DCM stages treat as a bad magnetometer sample."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        return (np.asarray(gain, dtype=np.float64) * np.asarray(raw, dtype=np.float64)) / (
-            np.asarray(ref, dtype=np.float64)
-        )
+        r = np.multiply(_per_row(gain, raw), raw, dtype=np.float64)
+        return np.divide(r, ref, out=r if _fits(r, ref) else None, dtype=np.float64)
 
 
 def subtract_offset(x, offset) -> np.ndarray:
     """``x − offset`` (offset in the field's units at this point of the pipeline)."""
-    return np.asarray(x, dtype=np.float64) - np.asarray(offset, dtype=np.float64)
+    return np.subtract(x, _per_row(offset, x), dtype=np.float64)
+
+
+def check_axis_signs(sign) -> np.ndarray:
+    """``sign`` as a float64 array, after checking every entry is +1 or -1."""
+    s = np.asarray(sign, dtype=np.float64)
+    if not all(v in (1.0, -1.0) for v in s.reshape(-1).tolist()):
+        raise ValueError(f"axis signs must be +1 or -1, got {sign!r}")
+    return s
 
 
 def apply_axis_sign(x, sign) -> np.ndarray:
     """``x · sign``, ``sign`` a ±1 per axis."""
-    s = np.asarray(sign, dtype=np.float64)
-    if not np.all((s == 1.0) | (s == -1.0)):
-        raise ValueError(f"axis signs must be +1 or -1, got {sign!r}")
-    return np.asarray(x, dtype=np.float64) * s
+    return np.multiply(x, _per_row(check_axis_signs(sign), x), dtype=np.float64)
 
 
 def apply_matrix(x, matrix) -> np.ndarray:
@@ -79,9 +126,23 @@ def mag_ref_ok(mag_ref, limits=(679.15, 1607.05)) -> np.ndarray:
     ``limits`` (the thesis's Min_Lim/Max_Lim). ``(n, 3)`` → ``(n,)`` bool; ``(3,)`` →
     bool."""
     lo, hi = float(limits[0]), float(limits[1])
-    r = np.asarray(mag_ref, dtype=np.float64)
+    r = np.asarray(mag_ref)
+    if r.dtype.kind not in "iu":  # counts compare in float64 as they are; float32 would not
+        r = r.astype(np.float64, copy=False)
     ok = (r > lo) & (r < hi)
     return ok.all(axis=-1)
+
+
+def mag_ref_bad_rows(mag_ref, limits=(679.15, 1607.05)) -> int:
+    """How many ``(n, 3)`` rows fail :func:`mag_ref_ok`. Usually none: the column's
+    minimum and maximum say so in two reductions (the float conversion is monotonic, and
+    a NaN fails both tests), so the per-row test runs only when some row is bad."""
+    r = np.asarray(mag_ref)
+    if not r.size:
+        return 0
+    if float(limits[0]) < float(r.min()) and float(r.max()) < float(limits[1]):
+        return 0
+    return int(r.shape[0] - np.count_nonzero(mag_ref_ok(r, limits)))
 
 
 class MeanOffsetEstimator:

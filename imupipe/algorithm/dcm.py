@@ -586,19 +586,24 @@ def propagate_thesis(
     which = resolve_backend(backend)
 
     new = state.copy()
-    out = np.full((n, 3, 3), np.nan)
+    # The kernel writes every row from ``start`` on, so only the rows before it are
+    # filled with NaN here (not the whole column first).
+    out = np.empty((n, 3, 3))
     start = 0
     if not new.initialised:
         if seed is None:
+            out.fill(np.nan)
             return out, new
         sd = np.asarray(seed, dtype=np.float64)
         if sd.shape != (n, 3, 3):
             raise ValueError(f"seed must have shape ({n}, 3, 3), got {sd.shape}")
         good = np.isfinite(sd.reshape(n, 9)).all(axis=1)
         if not good.any():
+            out.fill(np.nan)
             return out, new
         k = int(np.argmax(good))
         new = ThesisState.from_dcm(sd[k], int(t[k]), new.counters)
+        out[:k] = np.nan
         out[k] = sd[k]
         start = k + 1
     if start >= n:

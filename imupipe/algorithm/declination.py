@@ -168,17 +168,42 @@ def rotate_mag_about_up(mag, accel, degrees) -> np.ndarray:
     delta = np.radians(np.asarray(degrees, dtype=np.float64))
     if delta.ndim:
         delta = delta.reshape(-1, 1)
+    # Term by term, into as few arrays as possible, with the operations of
+    # ``v*c + (k×v)*s + k*(k·v)*(1-c)`` (np.cross's, einsum's) in the same order; an
+    # (n, 1) column is applied column by column, which numpy does much faster than
+    # broadcasting it over (n, 3).
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         n2 = np.einsum("ij,ij->i", a2, a2)
-        good = np.isfinite(n2) & (n2 > 0.0)
-        k = a2 / np.sqrt(n2)[:, None]
+        root = np.sqrt(n2)
+        k = np.empty_like(a2)
+        for j in range(3):
+            np.divide(a2[:, j], root, out=k[:, j])
         c = np.cos(delta)
         s = np.sin(delta)
-        kxv = np.cross(k, v2)
-        kdv = np.einsum("ij,ij->i", k, v2)[:, None]
-        out = v2 * c + kxv * s + k * kdv * (1.0 - c)
-        out[~good] = np.nan
+        kdv = np.einsum("ij,ij->i", k, v2)
+        out = _cross(k, v2, np.empty_like(v2))
+        out *= s
+        out += v2 * c
+        along = np.empty_like(k)
+        for j in range(3):
+            np.multiply(k[:, j], kdv, out=along[:, j])
+        along *= 1.0 - c
+        out += along
+        # rows whose up is zero or not finite: usually none, which min and max tell
+        if len(n2) and not (n2.min() > 0.0 and np.isfinite(n2.max())):
+            out[~(np.isfinite(n2) & (n2 > 0.0))] = np.nan
     return out[0] if single else out
+
+
+def _cross(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Row-wise ``a × b`` into ``out`` (``(n, 3)``), evaluated exactly as ``np.cross``
+    (``a1*b2 - a2*b1``, ...), without its copies of both inputs."""
+    tmp = np.empty(len(a))
+    for i, j, m in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        np.multiply(a[:, j], b[:, m], out=out[:, i])
+        np.multiply(a[:, m], b[:, j], out=tmp)
+        out[:, i] -= tmp
+    return out
 
 
 def rotate_dcm_world(dcm, degrees) -> np.ndarray:

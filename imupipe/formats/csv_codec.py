@@ -529,25 +529,28 @@ class RowBlock:
         n = len(batch)
         cols: dict[bool, list[np.ndarray]] = {True: [], False: []}  # int?: 2-D columns
         plan: list[int] = []  # per cell: float column j, or int column -1 - j
-        masks: list[np.ndarray] = []
+        widths: list[int] = []
         for f in schema.fields:
             col = batch.columns[f.name].reshape(n, -1)
+            widths.append(col.shape[1])
             is_int = f.dtype.kind in "iu"
             first = sum(c.shape[1] for c in cols[is_int])
             plan += [-1 - j if is_int else j for j in range(first, first + col.shape[1])]
             cols[is_int].append(col)
-            mask = batch.present.get(f.name)
-            masks.append(np.ones(n, bool) if mask is None else mask)
-            masks[-1] = np.broadcast_to(masks[-1][:, None], col.shape)
         self.t_ns = np.array(batch.t_ns, dtype=np.int64)
         self.ints = _owned_block(cols[True], n, np.int64)
         self.floats = _owned_block(cols[False], n, np.float64)
         self.plan = np.array(plan, np.int64)
-        self.present = (
-            np.concatenate(masks, axis=1).astype(np.uint8)
-            if batch.present
-            else np.zeros((0, len(plan)), np.uint8)
-        )
+        if batch.present:  # one flag per cell (most batches have no mask at all)
+            self.present = np.ones((n, len(plan)), np.uint8)
+            cell = 0
+            for f, width in zip(schema.fields, widths, strict=True):
+                mask = batch.present.get(f.name)
+                if mask is not None:
+                    self.present[:, cell : cell + width] = mask[:, None]
+                cell += width
+        else:
+            self.present = np.zeros((0, len(plan)), np.uint8)
 
     @staticmethod
     def supports(schema: Schema) -> bool:
@@ -568,10 +571,11 @@ class RowBlock:
 
 
 def _owned_block(cols: list[np.ndarray], n: int, dtype: type) -> np.ndarray:
-    """The columns side by side in a new C-ordered ``dtype`` array."""
+    """The columns side by side in a new C-ordered ``dtype`` array (one pass: the cast
+    happens while concatenating)."""
     if not cols:
         return np.empty((n, 0), dtype)
-    return np.concatenate(cols, axis=1).astype(dtype)
+    return np.concatenate(cols, axis=1, dtype=dtype, casting="unsafe")
 
 
 def _slow_row(batch: Batch, schema: Schema, i: int) -> str:

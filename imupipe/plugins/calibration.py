@@ -16,7 +16,8 @@ from imupipe.algorithm.calibration import (
     MeanOffsetEstimator,
     apply_axis_sign,
     apply_matrix,
-    mag_ref_ok,
+    check_axis_signs,
+    mag_ref_bad_rows,
     scale_affine,
     scale_with_ref,
     subtract_offset,
@@ -117,6 +118,18 @@ class Scale(Stage):
         if getattr(self.maps.get("temp"), "matrix", None) is not None:
             raise ValueError("scale: temp has one axis; a matrix needs three")
         self.ref_out_of_limits = 0
+        # The per-axis constants, checked once (not on every batch): (lsb, intercept) of a
+        # linear map, the gain of a ref map.
+        self.consts: dict[str, tuple[np.ndarray, ...]] = {}
+        for name, m in self.maps.items():
+            if isinstance(m, RefScale):
+                self.consts[name] = (per_axis(m.gain, 3, "mag gain"),)
+            else:
+                w = _WIDTH[name]
+                self.consts[name] = (
+                    per_axis(m.lsb_per_unit, w, f"{name} lsb_per_unit"),
+                    per_axis(m.intercept, w, f"{name} intercept"),
+                )
 
     def required_fields(self) -> Mapping[str, tuple[str, ...]]:
         needs = {f: ("lsb",) for f in self.maps}
@@ -138,17 +151,15 @@ class Scale(Stage):
         for name, m in self.maps.items():
             raw = batch.columns[name]
             if isinstance(m, RefScale):
-                ref = batch.columns[m.ref_field]
-                cols[name] = _apply_matrix(
-                    scale_with_ref(raw, ref, per_axis(m.gain, 3, "mag gain")), m.matrix
-                )
-                if m.ref_limits is not None and len(batch):
+                # float64 once: the division and the limit check both read it
+                ref = np.asarray(batch.columns[m.ref_field], dtype=np.float64)
+                cols[name] = _apply_matrix(scale_with_ref(raw, ref, *self.consts[name]), m.matrix)
+                if m.ref_limits is not None:
                     self._check_ref(ref, m.ref_limits)
             else:
-                w = _WIDTH[name]
-                shape = (w,) if raw.ndim > 1 else ()
-                lsb = per_axis(m.lsb_per_unit, w, f"{name} lsb_per_unit").reshape(shape)
-                icp = per_axis(m.intercept, w, f"{name} intercept").reshape(shape)
+                lsb, icp = self.consts[name]
+                if raw.ndim == 1:  # a one-axis field (temp): scalars
+                    lsb, icp = lsb.reshape(()), icp.reshape(())
                 if m.matrix is None:
                     cols[name] = scale_affine(raw, lsb, icp)
                 else:
@@ -156,7 +167,7 @@ class Scale(Stage):
         return batch.with_columns(cols)
 
     def _check_ref(self, ref: np.ndarray, limits: tuple[float, float]) -> None:
-        bad = int((~mag_ref_ok(ref, limits)).sum())
+        bad = mag_ref_bad_rows(ref, limits)
         if bad and not self.ref_out_of_limits:
             self.ctx.log.warning(
                 "mag_ref is outside the HMC5883L self-test limits %s on at least one axis "
@@ -237,6 +248,11 @@ class Offset(Stage):
         }
         self.held: list[Batch] = []
         self.seen = 0
+        self.fixed = {  # checked once, not on every batch
+            f: per_axis(o.value, _WIDTH[f], f"{f} offset")
+            for f, o in self.offsets.items()
+            if o.value is not None
+        }
 
     def required_fields(self) -> Mapping[str, tuple[str, ...]]:
         needs = {f: (o.unit,) if o.unit else () for f, o in self.offsets.items()}
@@ -252,22 +268,23 @@ class Offset(Stage):
     def _offset(self, name: str) -> np.ndarray:
         if name in self.estimators:
             return self.estimators[name].offset
-        return per_axis(self.offsets[name].value, _WIDTH[name], f"{name} offset")
+        return self.fixed[name]
 
     def _apply(self, batch: Batch) -> Batch:
         cols = {}
         for name, o in self.offsets.items():
-            off = self._offset(name)
             x = batch.columns[name]
             if o.per_degc is not None:  # per-sample offset, (n, width)
                 temp = as_float(batch, "temp").reshape(-1, 1)
                 temp = np.where(np.isfinite(temp), temp, o.temp_ref)  # no reading: no drift
                 drift = per_axis(o.per_degc, _WIDTH[name], f"{name} per_degc")
-                off = off + (temp - o.temp_ref) * drift
+                off = self._offset(name) + (temp - o.temp_ref) * drift
                 if x.ndim == 1:
                     off = off[:, 0]
-            elif x.ndim == 1:
-                off = off[0]
+            else:
+                off = self._offset(name)
+                if x.ndim == 1:
+                    off = off[0]
             cols[name] = _apply_matrix(subtract_offset(x, off), o.matrix)
         return batch.with_columns(cols)
 
@@ -338,6 +355,11 @@ class AxisSign(Stage):
         self.signs = {f: getattr(params, f) for f in ("accel", "gyro", "mag") if getattr(params, f)}
         if not self.signs:
             raise ValueError("axis_sign: configure at least one of accel, gyro, mag")
+        # x · (+1, +1, +1) is x, bit for bit (-0.0 and NaN included), so such a field is
+        # passed on as it is when it is a C-ordered float64 column (what the product would
+        # be), without a copy.
+        self.factors = {f: check_axis_signs(s) for f, s in self.signs.items()}
+        self.identity = {f for f, s in self.signs.items() if all(v == 1 for v in s)}
 
     def required_fields(self) -> Mapping[str, tuple[str, ...]]:
         return {f: () for f in self.signs}
@@ -346,9 +368,12 @@ class AxisSign(Stage):
         return schema.with_fields(*(schema[f].with_unit(schema[f].unit, FLOAT) for f in self.signs))
 
     def process(self, batch: Batch) -> Batch:
-        return batch.with_columns(
-            {f: apply_axis_sign(batch.columns[f], s) for f, s in self.signs.items()}
-        )
+        cols = {}
+        for f, s in self.factors.items():
+            x = batch.columns[f]
+            same = f in self.identity and x.dtype == np.float64 and x.flags.c_contiguous
+            cols[f] = x if same else apply_axis_sign(x, s)
+        return batch.with_columns(cols)
 
 
 @hookimpl
