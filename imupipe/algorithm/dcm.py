@@ -193,6 +193,7 @@ class InitAccumulator:
         self.dcm0: np.ndarray | None = None
         self.t0_ns: int | None = None
         self.index: int | None = None  # stream index of the DCM0 row
+        self._no_rows = np.empty((0, 3, 3))
 
     @property
     def done(self) -> bool:
@@ -202,10 +203,10 @@ class InitAccumulator:
         """Feed one batch; returns its ``(n, 3, 3)`` DCM column: NaN except the DCM0 row."""
         t = np.asarray(t_ns).reshape(-1)
         n = len(t)
-        out = np.full((n, 3, 3), np.nan)
         if self.done or n == 0:
             self.count += n
-            return out
+            return self._no_orientation(n)
+        out = np.full((n, 3, 3), np.nan)
         a = np.asarray(accel, dtype=np.float64).reshape(n, 3)
         m = np.asarray(mag, dtype=np.float64).reshape(n, 3)
         start = 0
@@ -265,6 +266,14 @@ class InitAccumulator:
                 self.count += n - i - 1
                 break
         return out
+
+    def _no_orientation(self, n: int) -> np.ndarray:
+        """The all-NaN column of a batch without the DCM0 row: one read-only array per
+        batch length, shared by the batches after DCM0 (instead of a new fill each)."""
+        if len(self._no_rows) != n:
+            self._no_rows = np.full((n, 3, 3), np.nan)
+            self._no_rows.flags.writeable = False
+        return self._no_rows
 
     def state(self) -> ThesisState:
         """A :class:`ThesisState` seeded with DCM0 (only once :attr:`done`)."""

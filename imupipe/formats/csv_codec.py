@@ -571,11 +571,26 @@ class RowBlock:
 
 
 def _owned_block(cols: list[np.ndarray], n: int, dtype: type) -> np.ndarray:
-    """The columns side by side in a new C-ordered ``dtype`` array (one pass: the cast
-    happens while concatenating)."""
-    if not cols:
-        return np.empty((n, 0), dtype)
-    return np.concatenate(cols, axis=1, dtype=dtype, casting="unsafe")
+    """The columns side by side in a new C-ordered ``dtype`` array.
+
+    A C-ordered column of that dtype is copied as one run of bytes per row: numpy copies
+    an ``(n, 9)`` slice element by element, about twice as slowly. Other columns are
+    cast on assignment (as ``astype`` would)."""
+    dtype = np.dtype(dtype)
+    out = np.empty((n, sum(c.shape[1] for c in cols)), dtype)
+    start = 0
+    for c in cols:
+        width = c.shape[1]
+        if c.dtype == dtype and c.flags.c_contiguous and n and width:
+            run = np.dtype((np.void, width * dtype.itemsize))
+            rows = np.ndarray(
+                (n,), run, buffer=out, offset=start * dtype.itemsize, strides=out.strides[:1]
+            )
+            rows[...] = c.view(run).reshape(n)
+        else:
+            out[:, start : start + width] = c
+        start += width
+    return out
 
 
 def _slow_row(batch: Batch, schema: Schema, i: int) -> str:

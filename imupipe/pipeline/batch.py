@@ -34,7 +34,7 @@ class Batch:
     present: Mapping[str, np.ndarray] = field(default_factory=dict)
 
     def __len__(self) -> int:
-        return int(self.t_ns.shape[0])
+        return len(self.t_ns)
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.columns[name]
@@ -114,13 +114,15 @@ def batch_mismatch(batch: Batch, schema: Schema) -> str | None:
     if not isinstance(t, np.ndarray) or t.ndim != 1 or t.dtype.kind != "i":
         return "t_ns must be a 1-D int64 array"
     n = len(t)
-    if set(batch.columns) != set(schema.names):
-        extra = sorted(set(batch.columns) - set(schema.names))
-        missing = sorted(set(schema.names) - set(batch.columns))
+    cols = batch.columns
+    # same count and every declared name present: the same set (schema names are unique)
+    if len(cols) != len(schema.fields) or not all(f.name in cols for f in schema.fields):
+        extra = sorted(set(cols) - set(schema.names))
+        missing = sorted(set(schema.names) - set(cols))
         parts = [f"missing {missing}" if missing else "", f"undeclared {extra}" if extra else ""]
         return "fields differ from the declared schema: " + ", ".join(p for p in parts if p)
     for f in schema.fields:
-        col = batch.columns[f.name]
+        col = cols[f.name]
         if not isinstance(col, np.ndarray):
             return f"field '{f.name}' is a {type(col).__name__}, not a numpy array"
         if col.shape[:1] != (n,):

@@ -31,10 +31,13 @@ def per_axis(value: float | list[float], width: int, what: str) -> np.ndarray:
 def orientation_mask(dcm: np.ndarray) -> np.ndarray | None:
     """Presence mask of a DCM column: rows with a finite DCM; None if all are.
 
-    The whole-array test comes first: it is ten times cheaper than the per-row one
-    (numpy reduces a 9-wide axis slowly) and on a propagated stream it is nearly always
-    the answer."""
-    fin = np.isfinite(dcm.reshape(len(dcm), -1))
-    if fin.all():
-        return None
-    return fin.all(axis=1)
+    A finite sum answers first (an inf or NaN anywhere would make it inf or NaN; a sum
+    that merely overflows takes the exact path): one pass, where the per-row test is
+    about twenty times slower (numpy reduces a 9-wide axis slowly). On a propagated
+    stream it is nearly always the answer."""
+    rows = dcm.reshape(len(dcm), -1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        if np.isfinite(rows.sum()):
+            return None
+    fin = np.isfinite(rows).all(axis=1)
+    return None if fin.all() else fin
