@@ -37,12 +37,13 @@ from .dcm import _jit, resolve_backend
 __all__ = ["extract_angles", "formula1", "formula2"]
 
 
-def _angles_loop(d, n, out, which):
-    """``d``: flat DCMs (9 per row), ``out``: flat (3 per row); which 1 or 2."""
+def _angles_loop(d, n, out1, out2, which):
+    """``d``: flat DCMs (9 per row); ``out1``/``out2``: flat formula 1/2 angles (3 per
+    row); ``which``: 1, 2, or 3 for both in one pass over ``d``."""
     r2d = 180.0 / math.pi
     for i in range(n):
         o = 9 * i
-        if which == 1:
+        if which != 2:
             s = d[o + 2]
             if s > 1.0:
                 s = 1.0
@@ -51,15 +52,18 @@ def _angles_loop(d, n, out, which):
             pitch = math.asin(s)
             roll = math.atan2(-d[o + 5], d[o + 8])
             yaw = math.atan2(-d[o + 1], d[o])
-        else:
+            out1[3 * i] = roll * r2d
+            out1[3 * i + 1] = pitch * r2d
+            out1[3 * i + 2] = yaw * r2d
+        if which != 1:
             lam = math.atan2(d[o + 7] - d[o + 3], d[o + 4] + d[o + 6])
             sig = math.atan2(d[o + 7] + d[o + 3], d[o + 4] - d[o + 6])
             roll = (sig + lam) / 2
             pitch = math.atan2(d[o + 2], math.cos(roll) * d[o + 8] - math.sin(roll) * d[o + 5])
             yaw = (sig - lam) / 2
-        out[3 * i] = roll * r2d
-        out[3 * i + 1] = pitch * r2d
-        out[3 * i + 2] = yaw * r2d
+            out2[3 * i] = roll * r2d
+            out2[3 * i + 1] = pitch * r2d
+            out2[3 * i + 2] = yaw * r2d
 
 
 def _numpy_angles(d: np.ndarray, which: int) -> np.ndarray:
@@ -78,7 +82,9 @@ def _numpy_angles(d: np.ndarray, which: int) -> np.ndarray:
     return np.stack([roll * r2d, pitch * r2d, yaw * r2d], axis=1)
 
 
-def _extract(dcm, which: int, backend: str) -> np.ndarray:
+def _extract(dcm, which: int, backend: str) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Formula 1 and/or 2 (``which``: 1, 2 or 3 for both); an angle array for each asked
+    for, None for the other."""
     d = np.ascontiguousarray(dcm, dtype=np.float64)
     single = d.shape == (3, 3)
     if single:
@@ -87,30 +93,32 @@ def _extract(dcm, which: int, backend: str) -> np.ndarray:
         raise ValueError(f"dcm must have shape (n, 3, 3) or (3, 3), got {d.shape}")
     n = len(d)
     if backend == "numpy":
-        res = _numpy_angles(d, which)
+        res = [_numpy_angles(d, k) if which & k else None for k in (1, 2)]
     else:
-        be = resolve_backend(backend)
-        if be == "numba":
-            res = np.empty(3 * n)
-            _jit(_angles_loop)(d.reshape(-1), n, res, which)
+        sizes = [3 * n if which & k else 0 for k in (1, 2)]  # an unused output stays empty
+        if resolve_backend(backend) == "numba":
+            out1, out2 = np.empty(sizes[0]), np.empty(sizes[1])
+            _jit(_angles_loop)(d.reshape(-1), n, out1, out2, which)
         else:
-            flat = [0.0] * (3 * n)
-            _angles_loop(d.reshape(-1).tolist(), n, flat, which)
-            res = np.array(flat, dtype=np.float64)
-        res = res.reshape(n, 3)
-    return res[0] if single else res
+            l1, l2 = [0.0] * sizes[0], [0.0] * sizes[1]
+            _angles_loop(d.reshape(-1).tolist(), n, l1, l2, which)
+            out1, out2 = np.array(l1, dtype=np.float64), np.array(l2, dtype=np.float64)
+        res = [o.reshape(n, 3) if which & k else None for k, o in ((1, out1), (2, out2))]
+    if single:
+        res = [None if r is None else r[0] for r in res]
+    return res[0], res[1]
 
 
 def formula1(dcm, *, backend: str = "auto") -> np.ndarray:
     """Formula 1 roll, pitch, yaw (degrees): ``(n, 3)`` from ``(n, 3, 3)``."""
-    return _extract(dcm, 1, backend)
+    return _extract(dcm, 1, backend)[0]
 
 
 def formula2(dcm, *, backend: str = "auto") -> np.ndarray:
     """Formula 2 roll, pitch, yaw (degrees), branch as computed: ``(n, 3)``."""
-    return _extract(dcm, 2, backend)
+    return _extract(dcm, 2, backend)[1]
 
 
 def extract_angles(dcm, *, backend: str = "auto") -> tuple[np.ndarray, np.ndarray]:
-    """``(angles, angles2)``: formula 1 and formula 2."""
-    return formula1(dcm, backend=backend), formula2(dcm, backend=backend)
+    """``(angles, angles2)``: formula 1 and formula 2, in one pass over the DCMs."""
+    return _extract(dcm, 3, backend)

@@ -115,12 +115,12 @@ def batch_mismatch(batch: Batch, schema: Schema) -> str | None:
         return "t_ns must be a 1-D int64 array"
     n = len(t)
     cols = batch.columns
-    # same count and every declared name present: the same set (schema names are unique)
-    if len(cols) != len(schema.fields) or not all(f.name in cols for f in schema.fields):
-        extra = sorted(set(cols) - set(schema.names))
-        missing = sorted(set(schema.names) - set(cols))
-        parts = [f"missing {missing}" if missing else "", f"undeclared {extra}" if extra else ""]
-        return "fields differ from the declared schema: " + ", ".join(p for p in parts if p)
+    # as many columns as fields, and each field found: the same set (names are unique)
+    if len(cols) != len(schema.fields):
+        return _field_set_problem(cols, schema)
+    for f in schema.fields:
+        if f.name not in cols:
+            return _field_set_problem(cols, schema)
     for f in schema.fields:
         col = cols[f.name]
         if not isinstance(col, np.ndarray):
@@ -135,6 +135,14 @@ def batch_mismatch(batch: Batch, schema: Schema) -> str | None:
         if m is not None and (m.dtype != bool or m.shape != (n,)):
             return f"the mask of field '{f.name}' must be bool of shape ({n},)"
     return None
+
+
+def _field_set_problem(cols: Mapping[str, np.ndarray], schema: Schema) -> str:
+    """The message of :func:`batch_mismatch` when the field names differ."""
+    extra = sorted(set(cols) - set(schema.names))
+    missing = sorted(set(schema.names) - set(cols))
+    parts = [f"missing {missing}" if missing else "", f"undeclared {extra}" if extra else ""]
+    return "fields differ from the declared schema: " + ", ".join(p for p in parts if p)
 
 
 def check_batch(batch: Batch, schema: Schema) -> None:

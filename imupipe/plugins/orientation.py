@@ -7,7 +7,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field as P
 
-from imupipe.algorithm.angles import formula1, formula2
+from imupipe.algorithm.angles import extract_angles, formula1, formula2
 from imupipe.algorithm.dcm import InitAccumulator, ThesisState, auto_backend, propagate_thesis
 from imupipe.algorithm.declination import add_declination_to_yaw
 from imupipe.algorithm.robust import RobustState, propagate_robust
@@ -237,13 +237,21 @@ class Angles(Stage):
         mask = orientation_mask(dcm)
         self.seen += len(batch)
         backend = auto_backend(expected=self.ctx.expected_samples, seen=self.seen)
+        wanted = self.params.formulas
+        if 1 in wanted and 2 in wanted:  # both in one pass over the DCMs
+            a1, a2 = extract_angles(dcm, backend=backend)
+            found = {"angles": a1, "angles2": a2}
+        else:
+            found = {
+                name: fn(dcm, backend=backend)
+                for name, k, fn in (("angles", 1, formula1), ("angles2", 2, formula2))
+                if k in wanted
+            }
         cols: dict[str, np.ndarray] = {}
-        for name, k, fn in (("angles", 1, formula1), ("angles2", 2, formula2)):
-            if k in self.params.formulas:
-                a = fn(dcm, backend=backend)
-                if self.yaw_offset:
-                    a = add_declination_to_yaw(a, self.yaw_offset)
-                cols[name] = a
+        for name, a in found.items():
+            if self.yaw_offset:
+                a = add_declination_to_yaw(a, self.yaw_offset)
+            cols[name] = a
         return batch.with_columns(cols, dict.fromkeys(cols, mask))
 
 
