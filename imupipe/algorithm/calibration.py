@@ -44,6 +44,7 @@ def _fits(r: np.ndarray, other) -> bool:
 
 
 _ROWS: dict[tuple[bytes, tuple[int, ...]], np.ndarray] = {}
+_ROWS_MAX_BYTES = 4 << 20  # the kept repeated rows (a few per stage and batch length)
 
 
 def _per_row(const, x) -> np.ndarray:
@@ -52,7 +53,8 @@ def _per_row(const, x) -> np.ndarray:
     numpy combines an ``(n, 3)`` array with a ``(3,)`` row through an inner loop of 3
     elements, about seven times slower than two arrays of one shape. So a row whose
     entries are equal (bit for bit) becomes that one value, and any other row is repeated
-    to ``x``'s shape (kept for later batches, read-only).
+    to ``x``'s shape (kept for later batches, read-only; batches too long to keep a copy
+    for get the row as it is).
     """
     c = np.asarray(const, dtype=np.float64)
     shape = np.shape(x)
@@ -63,7 +65,10 @@ def _per_row(const, x) -> np.ndarray:
         return c[0]
     rows = _ROWS.get(key)
     if rows is None:
-        if len(_ROWS) >= 64:
+        size = shape[0] * shape[1] * 8
+        if size > _ROWS_MAX_BYTES // 8:
+            return c
+        if size + sum(r.nbytes for r in _ROWS.values()) > _ROWS_MAX_BYTES:
             _ROWS.clear()
         rows = np.ascontiguousarray(np.broadcast_to(c, shape))
         rows.flags.writeable = False
