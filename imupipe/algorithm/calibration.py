@@ -68,7 +68,7 @@ def _per_row(const, x) -> np.ndarray:
         size = shape[0] * shape[1] * 8
         if size > _ROWS_MAX_BYTES // 8:
             return c
-        if size + sum(r.nbytes for r in _ROWS.values()) > _ROWS_MAX_BYTES:
+        if size + sum(r.nbytes for r in list(_ROWS.values())) > _ROWS_MAX_BYTES:  # thread-safe
             _ROWS.clear()
         rows = np.ascontiguousarray(np.broadcast_to(c, shape))
         rows.flags.writeable = False
