@@ -529,25 +529,28 @@ class RowBlock:
         n = len(batch)
         cols: dict[bool, list[np.ndarray]] = {True: [], False: []}  # int?: 2-D columns
         plan: list[int] = []  # per cell: float column j, or int column -1 - j
-        masks: list[np.ndarray] = []
+        widths: list[int] = []
         for f in schema.fields:
             col = batch.columns[f.name].reshape(n, -1)
+            widths.append(col.shape[1])
             is_int = f.dtype.kind in "iu"
             first = sum(c.shape[1] for c in cols[is_int])
             plan += [-1 - j if is_int else j for j in range(first, first + col.shape[1])]
             cols[is_int].append(col)
-            mask = batch.present.get(f.name)
-            masks.append(np.ones(n, bool) if mask is None else mask)
-            masks[-1] = np.broadcast_to(masks[-1][:, None], col.shape)
         self.t_ns = np.array(batch.t_ns, dtype=np.int64)
         self.ints = _owned_block(cols[True], n, np.int64)
         self.floats = _owned_block(cols[False], n, np.float64)
         self.plan = np.array(plan, np.int64)
-        self.present = (
-            np.concatenate(masks, axis=1).astype(np.uint8)
-            if batch.present
-            else np.zeros((0, len(plan)), np.uint8)
-        )
+        if batch.present:  # one flag per cell (most batches have no mask at all)
+            self.present = np.ones((n, len(plan)), np.uint8)
+            cell = 0
+            for f, width in zip(schema.fields, widths, strict=True):
+                mask = batch.present.get(f.name)
+                if mask is not None:
+                    self.present[:, cell : cell + width] = mask[:, None]
+                cell += width
+        else:
+            self.present = np.zeros((0, len(plan)), np.uint8)
 
     @staticmethod
     def supports(schema: Schema) -> bool:
@@ -568,10 +571,26 @@ class RowBlock:
 
 
 def _owned_block(cols: list[np.ndarray], n: int, dtype: type) -> np.ndarray:
-    """The columns side by side in a new C-ordered ``dtype`` array."""
-    if not cols:
-        return np.empty((n, 0), dtype)
-    return np.concatenate(cols, axis=1).astype(dtype)
+    """The columns side by side in a new C-ordered ``dtype`` array.
+
+    A C-ordered column of that dtype is copied as one run of bytes per row: numpy copies
+    an ``(n, 9)`` slice element by element, about twice as slowly. Other columns are
+    cast on assignment (as ``astype`` would)."""
+    dtype = np.dtype(dtype)
+    out = np.empty((n, sum(c.shape[1] for c in cols)), dtype)
+    start = 0
+    for c in cols:
+        width = c.shape[1]
+        if c.dtype == dtype and c.flags.c_contiguous and n and width:
+            run = np.dtype((np.void, width * dtype.itemsize))
+            rows = np.ndarray(
+                (n,), run, buffer=out, offset=start * dtype.itemsize, strides=out.strides[:1]
+            )
+            rows[...] = c.view(run).reshape(n)
+        else:
+            out[:, start : start + width] = c
+        start += width
+    return out
 
 
 def _slow_row(batch: Batch, schema: Schema, i: int) -> str:

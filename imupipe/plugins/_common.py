@@ -29,6 +29,15 @@ def per_axis(value: float | list[float], width: int, what: str) -> np.ndarray:
 
 
 def orientation_mask(dcm: np.ndarray) -> np.ndarray | None:
-    """Presence mask of a DCM column: rows with a finite DCM; None if all are."""
-    ok = np.isfinite(dcm.reshape(len(dcm), -1)).all(axis=1)
-    return None if ok.all() else ok
+    """Presence mask of a DCM column: rows with a finite DCM; None if all are.
+
+    A finite sum answers first (an inf or NaN anywhere would make it inf or NaN; a sum
+    that merely overflows takes the exact path): one pass, where the per-row test is
+    about twenty times slower (numpy reduces a 9-wide axis slowly). On a propagated
+    stream it is nearly always the answer."""
+    rows = dcm.reshape(len(dcm), -1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        if np.isfinite(rows.sum()):
+            return None
+    fin = np.isfinite(rows).all(axis=1)
+    return None if fin.all() else fin
