@@ -12,7 +12,17 @@ conversion", PLDI 2018, here in its portable 64-bit form; the power-of-5 tables 
 computed exactly with Python integers at import), laid out by CPython's rules (fixed
 notation for 1e-4 <= |x| < 1e16 with at least one decimal, otherwise ``d.ddde±XX``;
 ``nan``, ``inf``, ``-inf``, ``-0.0``). tests/formats/test_csv_kernels.py compares it with
-``repr`` on millions of doubles, edge cases included.
+``repr`` on millions of doubles, edge cases and every place of the decimal point included.
+
+Speed (``python bench/format_floats.py``: IMU-like values, 9 in [-1, 1] and 6 in
+[-180, 180] of every 15): ~37 ns per float, against ~64 ns before the steps below, in the
+same process on a shared 2-core machine. The code is written for it where a measurement
+said so, each step saying why: Ryū's 128-bit products in LLVM's 128-bit integers
+(:func:`_mul_shift64`, 21 → 17 ns for the digits alone); the text written through a raw
+pointer, not the array (an atomic reference-count update per call otherwise, ~15 ns); the
+digits padded to 17 and made as two 8-digit words by multiplications, then each byte
+stored at its final place around the decimal point (no digit moving, no branch on the
+point's place or on the sign, no loop for the digit count).
 
 Imported only on the compiled path (it imports numba at import time).
 """
@@ -20,7 +30,10 @@ Imported only on the compiled path (it imports numba at import time).
 from __future__ import annotations
 
 import numpy as np
-from numba.extending import register_jitable
+from llvmlite import ir
+from numba.core import types
+from numba.cpython.unsafe.numbers import leading_zeros
+from numba.extending import intrinsic, register_jitable
 
 __all__ = ["MAX_FLOAT_CHARS", "MAX_INT_CHARS", "format_rows_kernel", "ryu_tables"]
 
@@ -92,18 +105,38 @@ def _umul128(a, b):
     return low, high
 
 
-@register_jitable
-def _mul_shift64(m, mul_lo, mul_hi, j):
-    """⌊m · mul / 2^j⌋ for a 128-bit ``mul``, 64 < j < 128."""
-    low1, high1 = _umul128(m, mul_hi)
-    _, high0 = _umul128(m, mul_lo)
-    total = high0 + low1
-    if total < high0:
-        high1 += _U1
-    dist = np.uint64(j - 64)
-    if dist == _U0:
-        return total
-    return (high1 << (_U64 - dist)) | (total >> dist)
+@intrinsic
+def _mul_shift64(typingctx, m, mul_lo, mul_hi, j):
+    """⌊m · mul / 2^j⌋ for a 128-bit ``mul`` = ``mul_hi``·2^64 + ``mul_lo``, 64 <= j < 128,
+    in LLVM's 128-bit integers: two 64×64→128-bit multiplies. (numba has no 128-bit type;
+    built from 32-bit halves with :func:`_umul128` it cost 8 multiplies, ~9 ns a float.)
+    No overflow: Ryū's ``m`` < 2^55 and ``mul_hi`` < 2^61."""
+    if not all(isinstance(a, types.Integer) for a in (m, mul_lo, mul_hi, j)):
+        return None
+
+    def codegen(context, builder, sig, args):
+        i128 = ir.IntType(128)
+        m128, lo, hi, shift = (builder.zext(a, i128) for a in args)
+        low_product_top = builder.lshr(builder.mul(m128, lo), ir.Constant(i128, 64))
+        total = builder.add(low_product_top, builder.mul(m128, hi))
+        shifted = builder.lshr(total, builder.sub(shift, ir.Constant(i128, 64)))
+        return builder.trunc(shifted, ir.IntType(64))
+
+    return types.uint64(m, mul_lo, mul_hi, j), codegen
+
+
+@intrinsic
+def _data_pointer(typingctx, array):
+    """The data of a C-contiguous uint8 array as a raw pointer, to write the text through:
+    an array passed to a helper costs an atomic reference-count update per call (numba
+    could not prune it here: ~15 ns a float), a pointer nothing; the array outlives it."""
+    if not (isinstance(array, types.Array) and array.dtype == types.uint8):
+        return None
+
+    def codegen(context, builder, sig, args):
+        return context.make_array(sig.args[0])(context, builder, args[0]).data
+
+    return types.CPointer(types.uint8)(array), codegen
 
 
 @register_jitable
@@ -227,7 +260,7 @@ def _shortest_common(vr, vp, vm):
     return vr + (_U1 if (vr == vm or round_up) else _U0), removed
 
 
-@register_jitable
+@register_jitable(inline="always")
 def _shortest(bits):
     """Ryū's d2d: the shortest decimal ``digits · 10^exponent`` that reads back to the
     positive finite, non-zero double with these bits. Returns (digits, exponent).
@@ -298,75 +331,142 @@ def write_int(v, out, pos):
     return _write_digits(u, out, pos, _digit_count(u))
 
 
+_E4 = np.uint64(10_000)
+_E8 = np.uint64(100_000_000)
+_E16 = np.uint64(10**16)
+_ASCII0 = np.uint64(0x3030303030303030)
+_LANES_7F = np.uint64(0x0000007F0000007F)
+_LANES_0F = np.uint64(0x000F000F000F000F)
+_U8 = np.uint64(8)
+_U16 = np.uint64(16)
+_U20 = np.uint64(20)
+_BYTE = np.uint64(0xFF)
+
+
+@register_jitable(inline="always")
+def _digit_count17(value):
+    """The number of decimal digits of 0 < ``value`` < 10^17, from its bit length: no
+    loop, so no mispredicted exit on digit counts that vary from value to value."""
+    t = ((64 - leading_zeros(value)) * 1233) >> 12  # ⌊bit length · log10(2)⌋, or one more
+    return t + np.int64(value >= _POW10[t])
+
+
+@register_jitable(inline="always")
+def _ascii8(value):
+    """The 8 decimal digits of ``value`` < 10^8 (leading zeros included) as ASCII bytes
+    in one uint64, the first digit in the low byte (SWAR: 4-, 2- and 1-digit lanes split
+    in parallel by multiplications, instead of a chain of four divisions)."""
+    high = value // _E4
+    merged = high | ((value - high * _E4) << _U32)  # two 4-digit lanes
+    top = ((merged * np.uint64(10486)) >> _U20) & _LANES_7F  # each lane // 100
+    hundreds = ((merged - _U100 * top) << _U16) | top  # four 2-digit lanes
+    tens = ((hundreds * np.uint64(103)) >> np.uint64(10)) & _LANES_0F  # each lane // 10
+    return (tens | ((hundreds - _U10 * tens) << _U8)) + _ASCII0
+
+
+@register_jitable(inline="always")
+def _seventeen_digits(digits, n):
+    """The ``n`` digits of ``digits`` padded with zeros to 17 (Ryū's never has more), as
+    the first digit (a number) and two words of 8 ASCII digits: every digit then has a
+    fixed place, the zeros of ``123.0`` come free, and the two words are two independent
+    chains of multiplications instead of one chain of eight divisions by 100."""
+    padded = digits * _POW10[17 - n]
+    first = padded // _E16
+    rest = padded - first * _E16
+    middle = rest // _E8
+    return first, _ascii8(middle), _ascii8(rest - middle * _E8)
+
+
+@register_jitable(inline="always")
+def _after(at, point):
+    """1 if digit ``at`` comes after the decimal point at ``point``, else 0, without a
+    branch (and without ``x if c else y``, which numba's inliner mishandles)."""
+    return ((point - 1 - at) >> 63) & 1
+
+
+@register_jitable(inline="always")
+def _put8(out, base, point, text, at):
+    """The 8 ASCII digits ``text`` as digits ``at`` to ``at + 7`` of :func:`_put_digits`."""
+    out[base + at + _after(at, point)] = text & _BYTE
+    out[base + at + 1 + _after(at + 1, point)] = (text >> _U8) & _BYTE
+    out[base + at + 2 + _after(at + 2, point)] = (text >> _U16) & _BYTE
+    out[base + at + 3 + _after(at + 3, point)] = (text >> np.uint64(24)) & _BYTE
+    out[base + at + 4 + _after(at + 4, point)] = (text >> _U32) & _BYTE
+    out[base + at + 5 + _after(at + 5, point)] = (text >> np.uint64(40)) & _BYTE
+    out[base + at + 6 + _after(at + 6, point)] = (text >> np.uint64(48)) & _BYTE
+    out[base + at + 7 + _after(at + 7, point)] = text >> np.uint64(56)
+
+
+@register_jitable(inline="always")
+def _put_digits(out, base, point, first, middle, last):
+    """The 17 digits ``first`` (a number) and ``middle``, ``last`` (8 ASCII bytes each)
+    at ``out[base:]``, with a gap for the decimal point after ``point`` >= 1 of them (17:
+    no gap). Each byte goes straight to its place: no moving digits afterwards, and no
+    branch on where the point is."""
+    out[base] = np.uint8(48) + np.uint8(first)
+    _put8(out, base, point, middle, 1)
+    _put8(out, base, point, last, 9)
+
+
+@register_jitable
+def _write_exponent(e, buf, at):
+    """``e±XX``: the exponent with a sign and at least two digits (C's ``%+.02d``)."""
+    buf[at] = 101
+    buf[at + 1] = 45 if e < 0 else 43
+    u = np.uint64(-e if e < 0 else e)
+    hundreds = 1 if u >= _U100 else 0
+    buf[at + 2] = 48 + u // _U100  # overwritten by the next digit if e < 100
+    r = np.int64(u % _U100) * 2
+    buf[at + 2 + hundreds] = _PAIRS[r]
+    buf[at + 3 + hundreds] = _PAIRS[r + 1]
+    return at + 4 + hundreds
+
+
 @register_jitable
 def write_float(bits, out, pos):
     """``repr(x)`` for the float64 ``x`` with these bits (its uint64 view); returns the
-    new position."""
+    new position. Bytes past it, up to ``pos + MAX_FLOAT_CHARS``, may be overwritten."""
     exponent = (bits >> _U52) & _M11
-    if exponent == _M11 and bits & _M52:
-        out[pos] = 110  # nan, whatever its sign
-        out[pos + 1] = 97
-        out[pos + 2] = 110
-        return pos + 3
-    if bits >> _SIGN:
-        out[pos] = 45
-        pos += 1
     if exponent == _M11:
+        if bits & _M52:
+            out[pos] = 110  # nan, whatever its sign
+            out[pos + 1] = 97
+            out[pos + 2] = 110
+            return pos + 3
+        out[pos] = 45
+        pos += np.int64(bits >> _SIGN)
         out[pos] = 105  # inf
         out[pos + 1] = 110
         out[pos + 2] = 102
         return pos + 3
+    out[pos] = 45  # overwritten by the first digit if x >= 0
+    pos += np.int64(bits >> _SIGN)
     if bits & _ABS == _U0:
         out[pos] = 48
         out[pos + 1] = 46
         out[pos + 2] = 48
         return pos + 3
     digits, exp10 = _shortest(bits)
-    n = _digit_count(digits)
+    n = _digit_count17(digits)
     point = n + exp10  # the decimal point sits after this many digits
-    if -4 < point <= 16:
-        if point <= 0:
-            out[pos] = 48
-            out[pos + 1] = 46
-            pos += 2
-            for _ in range(-point):
-                out[pos] = 48
-                pos += 1
-            return _write_digits(digits, out, pos, n)
-        if point >= n:
-            pos = _write_digits(digits, out, pos, n)
-            for _ in range(point - n):
-                out[pos] = 48
-                pos += 1
-            out[pos] = 46
-            out[pos + 1] = 48
-            return pos + 2
-        # digits[:point] "." digits[point:]
-        end = _write_digits(digits, out, pos + 1, n)
-        for p in range(pos, pos + point):
-            out[p] = out[p + 1]
+    first, middle_text, last_text = _seventeen_digits(digits, n)
+    if 0 < point <= 16:  # ddd.ddd, ddd.0
+        _put_digits(out, pos, point, first, middle_text, last_text)
         out[pos + point] = 46
-        return end
-    # d[.ddd]e±XX
-    end = _write_digits(digits, out, pos + 1, n)
-    out[pos] = out[pos + 1]
-    if n > 1:
+        return pos + max(n, point + 1) + 1
+    if -4 < point <= 0:  # 0.000ddd
+        out[pos] = 48
         out[pos + 1] = 46
-    else:
-        end = pos + 1
-    out[end] = 101
-    e = point - 1
-    if e < 0:
-        out[end + 1] = 45
-        e = -e
-    else:
-        out[end + 1] = 43
-    pos = end + 2
-    if e < 10:
-        out[pos] = 48  # at least two exponent digits, as C's %+.02d
-        pos += 1
-    ue = np.uint64(e)
-    return _write_digits(ue, out, pos, _digit_count(ue))
+        out[pos + 2] = 48
+        out[pos + 3] = 48
+        out[pos + 4] = 48
+        _put_digits(out, pos + 2 - point, 17, first, middle_text, last_text)
+        return pos + 2 - point + n
+    # d[.ddd]e±XX
+    _put_digits(out, pos, 1, first, middle_text, last_text)
+    out[pos + 1] = 46
+    mantissa_end = pos + (n + 1 if n > 1 else 1)  # "1e-05" has no point
+    return _write_exponent(point - 1, out, mantissa_end)
 
 
 def format_rows_kernel(t_ns, ints, floats, plan, present, out):  # pragma: no cover
@@ -378,18 +478,19 @@ def format_rows_kernel(t_ns, ints, floats, plan, present, out):  # pragma: no co
     n = t_ns.shape[0]
     masked = present.shape[0] > 0
     pos = 0
+    text = _data_pointer(out)
     for r in range(n):
-        pos = write_int(t_ns[r], out, pos)
+        pos = write_int(t_ns[r], text, pos)
         for c in range(plan.shape[0]):
-            out[pos] = 44
+            text[pos] = 44
             pos += 1
             if masked and present[r, c] == 0:
                 continue
             p = plan[c]
             if p >= 0:
-                pos = write_float(floats[r, p], out, pos)
+                pos = write_float(floats[r, p], text, pos)
             else:
-                pos = write_int(ints[r, -1 - p], out, pos)
-        out[pos] = 10
+                pos = write_int(ints[r, -1 - p], text, pos)
+        text[pos] = 10
         pos += 1
     return pos

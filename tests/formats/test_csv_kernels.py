@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import sys
+from decimal import Decimal
 
 import numpy as np
 import pytest
@@ -54,6 +55,60 @@ def test_edge_cases_print_as_repr():
     p10 = np.array([10.0**k for k in range(-300, 300)])
     neighbours = np.concatenate([np.nextafter(p10, np.inf), np.nextafter(p10, -np.inf)])
     assert_like_repr(np.concatenate([EDGES, powers, binary, neighbours]))
+
+
+def every_layout() -> np.ndarray:
+    """Values for every place of the decimal point (``0.000ddd`` to ``d.ddde+16`` and
+    beyond), each with 1 to 17 digits, and both signs: the layouts of write_float."""
+    rng = np.random.default_rng(17)
+    values = []
+    for digits in range(1, 18):
+        mantissas = rng.integers(10 ** (digits - 1), 10**digits, 8)
+        mantissas[mantissas % 10 == 0] += 1  # exactly ``digits`` significant digits
+        for point in range(-6, 20):
+            values += [float(f"{m}e{point - digits}") for m in mantissas.tolist()]
+    values = np.array(values)
+    return np.concatenate([values, -values])
+
+
+def test_every_decimal_point_place_and_digit_count_prints_as_repr():
+    values = every_layout()
+    shapes = set()
+    for v in values.tolist():
+        d = Decimal(repr(v)).normalize().as_tuple()
+        shapes.add((len(d.digits), len(d.digits) + d.exponent))  # (digits, point)
+    assert {(n, p) for n in range(1, 18) for p in range(-5, 20)} <= shapes
+    assert_like_repr(values)
+
+
+def test_subnormals_and_integral_values_print_as_repr():
+    rng = np.random.default_rng(5)
+    subnormal = rng.integers(1, 2**52, 50_000, dtype=np.uint64).view(np.float64)
+    small_ints = np.arange(-1000, 1000, dtype=np.float64)
+    near_integers = np.nextafter(small_ints, np.inf)
+    assert_like_repr(np.concatenate([subnormal, small_ints, near_integers, 2.0 ** -np.arange(60)]))
+
+
+def test_write_float_writes_no_more_than_max_float_chars():
+    """write_float may overwrite bytes past its text (the next cell's), but never past
+    ``pos + MAX_FLOAT_CHARS``: the row buffer is sized for that."""
+    numba = pytest.importorskip("numba")
+    from imupipe.formats import csv_kernels as k
+
+    @numba.njit
+    def spill(bits, out):
+        worst = 0
+        for i in range(bits.shape[0]):
+            out[:] = 255
+            end = k.write_float(bits[i], out, 0)
+            for j in range(out.shape[0] - 1, end - 1, -1):
+                if out[j] != 255:
+                    worst = max(worst, j + 1)
+                    break
+        return worst
+
+    bits = np.concatenate([np.array(EDGES), every_layout()]).view(np.uint64)
+    assert spill(bits, np.empty(k.MAX_FLOAT_CHARS + 16, np.uint8)) <= k.MAX_FLOAT_CHARS
 
 
 def test_random_bit_patterns_print_as_repr():
