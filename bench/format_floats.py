@@ -3,7 +3,9 @@ earlier version of itself, in ns per float, rounds alternated in one process (th
 may be shared: compare the two columns of one run, not runs of different days).
 
 - ``shortest``: Ryū's digits alone (``_shortest``);
-- ``write_float``: the whole ``repr`` (digits and layout) of each value into a buffer;
+- ``write_float``: the whole ``repr`` (digits and layout) of each value into a buffer,
+  through the raw pointer ``format_rows_kernel`` writes through (``array``: given the
+  array instead, as before: numba updates its reference count at every call);
 - ``rows``: ``format_rows_kernel`` on 15-float rows as the thesis writes them (t_ns ~1e18,
   9 DCM entries in [-1, 1], 6 angles in degrees), per float.
 
@@ -69,8 +71,17 @@ def drivers(k: types.ModuleType) -> dict:
             pos += 1
         return pos
 
+    @numba.njit(nogil=True)
+    def floats_array(bits, out):
+        pos = 0
+        for i in range(bits.shape[0]):
+            pos = write_float(bits[i], out, pos)
+            out[pos] = 44
+            pos += 1
+        return pos
+
     rows = numba.njit(nogil=True)(rows_kernel)
-    return {"shortest": only_shortest, "write_float": floats, "rows": rows}
+    return {"shortest": only_shortest, "write_float": floats, "array": floats_array, "rows": rows}
 
 
 def main() -> None:
@@ -98,11 +109,13 @@ def main() -> None:
     inputs = {
         "shortest": (flat, out),
         "write_float": (flat, out),
+        "array": (flat, out),
         "rows": (t_ns, ints, table.view(np.uint64), plan, present, out),
     }
     small = {
         "shortest": (flat[:15], out),
         "write_float": (flat[:15], out),
+        "array": (flat[:15], out),
         "rows": (t_ns[:1], ints[:1], table[:1].view(np.uint64), plan, present, out),
     }
     texts = {}
