@@ -15,14 +15,14 @@ notation for 1e-4 <= |x| < 1e16 with at least one decimal, otherwise ``d.ddde±X
 ``repr`` on millions of doubles, edge cases and every place of the decimal point included.
 
 Speed (``python bench/format_floats.py``: IMU-like values, 9 in [-1, 1] and 6 in
-[-180, 180] of every 15): ~37 ns per float, against ~64 ns before the steps below, in the
-same process on a shared 2-core machine. The code is written for it where a measurement
-said so, each step saying why: Ryū's 128-bit products in LLVM's 128-bit integers
-(:func:`_mul_shift64`, 21 → 17 ns for the digits alone); the text written through a raw
-pointer, not the array (an atomic reference-count update per call otherwise, ~15 ns); the
-digits padded to 17 and made as two 8-digit words by multiplications, then each byte
-stored at its final place around the decimal point (no digit moving, no branch on the
-point's place or on the sign, no loop for the digit count).
+[-180, 180] of every 15): ~40 ns per float, against ~63 ns before the steps below (rounds
+alternated in one process, 15M floats, on a loaded 2-core machine). The code is written
+for speed where a measurement said so, each step saying why: Ryū's 128-bit products in
+LLVM's 128-bit integers (:func:`_mul_shift64`, 22 → 17 ns for the digits alone); the
+text written through a raw pointer, not the array (an atomic reference-count update per
+call otherwise, ~11 ns); the digits padded to 17 and made as two 8-digit words by
+multiplications, then each byte stored at its final place around the decimal point (no
+digit moving, no branch on the point's place or on the sign, no loop for the digit count).
 
 Imported only on the compiled path (it imports numba at import time).
 """
@@ -109,7 +109,7 @@ def _umul128(a, b):
 def _mul_shift64(typingctx, m, mul_lo, mul_hi, j):
     """⌊m · mul / 2^j⌋ for a 128-bit ``mul`` = ``mul_hi``·2^64 + ``mul_lo``, 64 <= j < 128,
     in LLVM's 128-bit integers: two 64×64→128-bit multiplies. (numba has no 128-bit type;
-    built from 32-bit halves with :func:`_umul128` it cost 8 multiplies, ~9 ns a float.)
+    built from 32-bit halves with :func:`_umul128` it cost 8 multiplies, ~5 ns a float.)
     No overflow: Ryū's ``m`` < 2^55 and ``mul_hi`` < 2^61."""
     if not all(isinstance(a, types.Integer) for a in (m, mul_lo, mul_hi, j)):
         return None
@@ -129,7 +129,7 @@ def _mul_shift64(typingctx, m, mul_lo, mul_hi, j):
 def _data_pointer(typingctx, array):
     """The data of a C-contiguous uint8 array as a raw pointer, to write the text through:
     an array passed to a helper costs an atomic reference-count update per call (numba
-    could not prune it here: ~15 ns a float), a pointer nothing; the array outlives it."""
+    could not prune it here: ~11 ns a float), a pointer nothing; the array outlives it."""
     if not (isinstance(array, types.Array) and array.dtype == types.uint8):
         return None
 
