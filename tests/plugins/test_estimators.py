@@ -80,6 +80,8 @@ def test_evaluate_command_scores_a_csv_estimate(broad, cli):
     assert r.returncode == 0, r.stderr
     assert "estimate" in r.stderr and "total" in r.stderr
     got = json.loads((broad / "e.json").read_text())["estimate"]
+    if not (broad / "scores.json").exists():  # the test above was not selected (-k)
+        run_yaml(COMPARE, broad)
     want = json.loads((broad / "scores.json").read_text())["robust"]
     assert got["total_rmse_deg"] == pytest.approx(want["total_rmse_deg"], rel=1e-9)
 
