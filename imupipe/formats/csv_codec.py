@@ -557,13 +557,22 @@ class RowBlock:
         """False for uint64 fields (the kernel prints int64)."""
         return all(f.dtype != np.uint64 for f in schema.fields)
 
-    def render(self) -> memoryview:
-        """The CSV lines (a view of a new buffer)."""
+    @property
+    def max_bytes(self) -> int:
+        """The most bytes :meth:`render` can write (its buffer's size)."""
+        from imupipe.formats import csv_kernels as k
+
+        cells = len(self.plan)
+        return len(self.t_ns) * (k.MAX_INT_CHARS + 1 + cells * (k.MAX_FLOAT_CHARS + 1))
+
+    def render(self, out: np.ndarray | None = None) -> memoryview:
+        """The CSV lines: a view of ``out`` (a uint8 buffer of at least
+        :attr:`max_bytes`, e.g. one whose bytes were written already) or of a new one."""
         from imupipe._jit import jit_kernel
         from imupipe.formats import csv_kernels as k
 
-        n, cells = len(self.t_ns), len(self.plan)
-        out = np.empty(n * (k.MAX_INT_CHARS + 1 + cells * (k.MAX_FLOAT_CHARS + 1)), np.uint8)
+        if out is None or len(out) < self.max_bytes:
+            out = np.empty(self.max_bytes, np.uint8)
         size = jit_kernel(k.format_rows_kernel)(
             self.t_ns, self.ints, self.floats.view(np.uint64), self.plan, self.present, out
         )

@@ -410,6 +410,35 @@ class CsvSinkParams(Params):
     )
 
 
+class BufferPool:
+    """Byte buffers whose bytes were written, kept for the next chunks.
+
+    Why: a new buffer of a megabyte or more per batch is fresh memory from the kernel, a
+    page fault and a zeroed page per 4 KB (half the minor faults of a 1M-row CSV run and
+    about 0.1 s of system time, measured with ``/usr/bin/time``). ``take`` and ``give``
+    may be called from any thread."""
+
+    def __init__(self, keep: int):
+        self.keep = keep
+        self._free: list[np.ndarray] = []
+        self._lock = threading.Lock()
+
+    def take(self, size: int) -> np.ndarray:
+        """A uint8 buffer of at least ``size`` bytes (its contents are garbage)."""
+        with self._lock:
+            for i, buf in enumerate(self._free):
+                if len(buf) >= size:
+                    return self._free.pop(i)
+        return np.empty(size, np.uint8)
+
+    def give(self, buf: object) -> None:
+        """Hand back a buffer from :meth:`take` once nothing reads it any more."""
+        if isinstance(buf, np.ndarray):
+            with self._lock:
+                if len(self._free) < self.keep:
+                    self._free.append(buf)
+
+
 class AtomicFile:
     """Write to a fresh temporary file beside ``path``; rename it into place on commit.
 
@@ -430,13 +459,23 @@ class AtomicFile:
 
     Every :data:`KICK_BYTES` written, the thread asks the kernel to start writing them
     back (``posix_fadvise``, which does not wait), so that the fsync of :meth:`commit`
-    does not find the whole file still in memory."""
+    does not find the whole file still in memory. With ``recycle``, a chunk given as a
+    memoryview of a buffer is handed to ``recycle(buffer)`` once its bytes are written
+    (see :class:`BufferPool`)."""
 
     QUEUE_CHUNKS = 4
     KICK_BYTES = 16 << 20
 
-    def __init__(self, path: Path, *, fsync_interval: float | None = None, log=None):
+    def __init__(
+        self,
+        path: Path,
+        *,
+        fsync_interval: float | None = None,
+        log=None,
+        recycle: Callable[[object], None] | None = None,
+    ):
         self.path = path
+        self.recycle = recycle
         self.log = log
         path.parent.mkdir(parents=True, exist_ok=True)
         outputs.warn_leftovers(path, log)
@@ -467,7 +506,11 @@ class AtomicFile:
         while (data := self._queue.get()) is not None:
             if self._error is None:
                 try:
-                    written += self.handle.write(data() if callable(data) else data) or 0
+                    chunk = data() if callable(data) else data
+                    written += self.handle.write(chunk) or 0
+                    if self.recycle is not None and isinstance(chunk, memoryview):
+                        self.recycle(chunk.obj)
+                    del chunk
                     if written - kicked >= self.KICK_BYTES:
                         kicked = self._kick_writeback(kicked, written)
                     if self.fsync_interval is not None:
@@ -536,6 +579,8 @@ class CsvSink(Sink):
         super().__init__(params, ctx)
         self.path = Path(params.path)
         self._out: AtomicFile | None = None
+        # the writer's queue, the chunk being written and the one being formatted
+        self._buffers = BufferPool(keep=AtomicFile.QUEUE_CHUNKS + 2)
         self.rows = 0
         self.kept: Path | None = None
 
@@ -556,7 +601,10 @@ class CsvSink(Sink):
 
     def open(self) -> None:
         self._out = AtomicFile(
-            self.path, fsync_interval=self.params.fsync_interval, log=self.ctx.log
+            self.path,
+            fsync_interval=self.params.fsync_interval,
+            log=self.ctx.log,
+            recycle=self._buffers.give,
         )
         self._out.write(header_line(self.schema_out).encode())
 
@@ -565,7 +613,9 @@ class CsvSink(Sink):
         self.rows += len(batch)
         fast = auto_backend(expected=self.ctx.expected_samples, seen=self.rows) == "numba"
         if fast and RowBlock.supports(self.schema_out):
-            self._out.write(RowBlock(batch, self.schema_out).render)  # on the writer thread
+            block = RowBlock(batch, self.schema_out)
+            take = self._buffers.take
+            self._out.write(lambda: block.render(take(block.max_bytes)))  # on the writer thread
         else:
             self._out.write(format_rows(batch, self.schema_out))
 

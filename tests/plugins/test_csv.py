@@ -289,9 +289,9 @@ def test_sink_writes_the_same_bytes_with_either_formatter(tmp_path, monkeypatch,
     threads = []
     render = csvfile.RowBlock.render
 
-    def spy(self):
+    def spy(self, out=None):
         threads.append(threading.current_thread())
-        return render(self)
+        return render(self, out)
 
     monkeypatch.setattr(csvfile.RowBlock, "render", spy)
     out = passthrough(tmp_path, "in.csv", batch_size=333)
@@ -363,7 +363,9 @@ def test_the_writer_starts_the_write_back_as_it_goes(tmp_path, monkeypatch):
     from imupipe.plugins.csvfile import AtomicFile
 
     if not hasattr(os, "posix_fadvise"):
-        pytest.skip("os.posix_fadvise exists only on Linux and some Unixes; elsewhere the writer has no write-back hint to give")
+        pytest.skip(
+            "os.posix_fadvise exists only on Linux and some Unixes; elsewhere the writer has no write-back hint to give"
+        )
     calls = []
     real = os.posix_fadvise
     monkeypatch.setattr(os, "posix_fadvise", lambda *a: (calls.append(a[1:3]), real(*a))[1])
@@ -483,3 +485,29 @@ def test_a_long_raw_csv_through_the_read_ahead_path(tmp_path, monkeypatch, bad_r
     with pytest.raises(NodeError) as info:
         passthrough(tmp_path, "in.csv")
     assert f"in.csv:{bad_row + 2}:" in str(info.value)
+
+
+def test_the_sink_reuses_a_buffer_only_after_its_bytes_are_written(tmp_path):
+    """AtomicFile hands a written chunk's buffer back (``recycle``); the pool gives it out
+    again; the file holds every chunk's own bytes."""
+    from imupipe.plugins.csvfile import AtomicFile, BufferPool
+
+    pool = BufferPool(keep=2)
+    out = AtomicFile(tmp_path / "o.csv", recycle=pool.give)
+    seen = []
+
+    def chunk(i):
+        def make():
+            buf = pool.take(4)
+            seen.append(id(buf))
+            buf[:4] = np.frombuffer(f"{i:03d}\n".encode(), np.uint8)
+            return memoryview(buf)[:4]
+
+        return make
+
+    for i in range(50):
+        out.write(chunk(i))
+    out.commit()
+    assert (tmp_path / "o.csv").read_text() == "".join(f"{i:03d}\n" for i in range(50))
+    assert len(set(seen)) < 50  # buffers came back and were used again
+    assert pool.take(10**6).size == 10**6  # too small a spare: a new buffer
