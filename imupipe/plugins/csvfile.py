@@ -451,9 +451,11 @@ class AtomicFile:
     :meth:`write` hands the bytes to a writer thread (the system call releases the GIL,
     so writing overlaps the next batch's work), or a function that makes them, which the
     thread calls (a compiled formatter that releases the GIL then runs beside the
-    pipeline); at most a few chunks wait in its queue, so memory stays bounded. When the
-    queue is full (the thread is behind), the caller runs such a function itself rather
-    than wait, so both cores format. An error of the thread is raised by the next
+    pipeline); at most :data:`QUEUE_CHUNKS` chunks wait in its queue, so memory stays
+    bounded. When :data:`BEHIND_CHUNKS` or more wait (the thread is behind), the caller
+    runs such a function itself and queues the bytes, so both cores format and neither
+    waits for the other: the thread catches up on the formatted chunks, and the caller
+    hands the next ones over again. An error of the thread is raised by the next
     :meth:`write` or by :meth:`commit`. ``handle`` may be written to directly instead,
     but not both: the first :meth:`write` owns the file from then on.
 
@@ -463,7 +465,11 @@ class AtomicFile:
     memoryview of a buffer is handed to ``recycle(buffer)`` once its bytes are written
     (see :class:`BufferPool`)."""
 
-    QUEUE_CHUNKS = 4
+    QUEUE_CHUNKS = 8
+    #: Why 2 and not "when the queue is full": a caller that formatted only when the
+    #: queue was full then waited for a free place, in turns with the thread, a third of
+    #: its time in a 1M-row run (py-spy; ``Queue.put``).
+    BEHIND_CHUNKS = 2
     KICK_BYTES = 16 << 20
 
     def __init__(
@@ -496,8 +502,8 @@ class AtomicFile:
             )
             self._thread.start()
         assert self._queue is not None
-        if callable(data) and self._queue.full():
-            data = data()  # the writer thread is behind: format here instead of waiting
+        if callable(data) and self._queue.qsize() >= self.BEHIND_CHUNKS:
+            data = data()  # the writer thread is behind: format here
         self._queue.put(data)
 
     def _drain(self) -> None:

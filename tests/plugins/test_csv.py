@@ -320,9 +320,9 @@ def test_a_formatting_error_on_the_writer_thread_reaches_commit(tmp_path):
     assert kept == out.tmp and kept.read_bytes() == b"header\n"
 
 
-def test_a_full_queue_is_formatted_by_the_caller_in_order(tmp_path):
-    """When the writer thread is behind, the next chunk is formatted by the caller (both
-    cores format), and the file still gets every chunk in order."""
+def test_when_the_writer_is_behind_the_caller_formats_in_order(tmp_path):
+    """When BEHIND_CHUNKS chunks wait for the writer thread, the next chunk is formatted
+    by the caller (both cores format), and the file still gets every chunk in order."""
     import threading
 
     from imupipe.plugins.csvfile import AtomicFile
@@ -335,7 +335,7 @@ def test_a_full_queue_is_formatted_by_the_caller_in_order(tmp_path):
         release.wait()  # the writer thread is busy until the caller formats chunk `last`
         return b"0\n"
 
-    last = AtomicFile.QUEUE_CHUNKS + 1
+    last = AtomicFile.BEHIND_CHUNKS + 1
 
     def chunk(i):
         def make():
