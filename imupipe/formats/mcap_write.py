@@ -54,6 +54,7 @@ import zlib
 from collections.abc import Callable, Mapping, Sequence
 from concurrent import futures
 from concurrent.futures import Future, ThreadPoolExecutor
+from functools import lru_cache
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -104,6 +105,34 @@ def _record_dtype(size: int) -> np.dtype:
             "formats": ["u1", "<u8", "<u2", "<u4", "<u8", "<u8", ("u1", (size,))],
             "offsets": [0, 1, 9, 11, 15, 23, 31],
             "itemsize": _MSG_HEADER + size,
+        }
+    )
+
+
+@lru_cache(maxsize=256)
+def _head_dtype(col: int, width: int) -> np.dtype:
+    """The sequence and times of the message record at byte ``col`` of ``width``-byte
+    rows (the fields :meth:`McapLogWriter._encode_rows` writes per message)."""
+    return np.dtype(
+        {
+            "names": ["seq", "log", "pub"],
+            "formats": ["<u4", "<u8", "<u8"],
+            "offsets": [col + 11, col + 15, col + 23],
+            "itemsize": width,
+        }
+    )
+
+
+@lru_cache(maxsize=256)
+def _shifted(dtype: np.dtype, base: int, width: int) -> np.dtype:
+    """``dtype``'s fields moved ``base`` bytes on, in ``width``-byte rows."""
+    assert dtype.names is not None and dtype.fields is not None
+    return np.dtype(
+        {
+            "names": list(dtype.names),
+            "formats": [dtype.fields[k][0] for k in dtype.names],
+            "offsets": [dtype.fields[k][1] + base for k in dtype.names],
+            "itemsize": width,
         }
     )
 
@@ -473,11 +502,7 @@ class McapLogWriter:
         except BaseException:
             self._restore(snapshot)
             raise
-        if (
-            self.flush_interval_s is not None
-            and time.monotonic() - self._last_flush >= self.flush_interval_s
-        ):
-            self.flush()
+        self._timed_flush()
 
     def write_multi(self, parts: Sequence[tuple[str, Any, Any, Any]]) -> None:
         """Write the messages of several topics, merged into log-time order.
@@ -506,7 +531,8 @@ class McapLogWriter:
         try:
             mats = [rc.as_payload_matrix(p[3]) for p in prepared]
             if self._same_rows(prepared, mats):
-                self._add_rows(prepared, mats)
+                mat, col = self._row_records(prepared, mats)
+                self._add_rows([(p[0], p[1]) for p in prepared], mat, col)
             else:
                 recs = []
                 for cid, log, pub, payloads in prepared:
@@ -517,11 +543,7 @@ class McapLogWriter:
         except BaseException:
             self._restore(snapshot)
             raise
-        if (
-            self.flush_interval_s is not None
-            and time.monotonic() - self._last_flush >= self.flush_interval_s
-        ):
-            self.flush()
+        self._timed_flush()
 
     def write_fields_multi(
         self,
@@ -540,15 +562,67 @@ class McapLogWriter:
         more parts already serialized, as :meth:`write_multi` takes them (``/tf``)."""
         t = np.asarray(t_ns, dtype=np.int64)
         log = t if log_time_ns is None else log_time_ns
-        parts = []
+        jobs = []
         for topic, fields in items:
             if topic not in self._topic_channel:
                 self.add_channel(topic)
-            msgtype = self._msgtype(topic)
             kw = {"frame_id": frame_id, **(extras or {}).get(topic, {})}
-            rows = rc.encode(topic, t_ns, fields, units, msgtype=msgtype, **kw)
+            jobs.append((topic, fields, kw))
+        if not encoded and jobs and self._encode_rows(jobs, t, log, units):
+            return
+        parts = []
+        for topic, fields, kw in jobs:
+            rows = rc.encode(topic, t_ns, fields, units, msgtype=self._msgtype(topic), **kw)
             parts.append((topic, log, t, rows))
         self.write_multi([*parts, *encoded])
+
+    def _encode_rows(self, jobs: list, t: np.ndarray, log_time_ns: Any, units: Any) -> bool:
+        """:meth:`write_fields_multi`'s usual case, topics of the same time-ordered rows:
+        each topic's messages are encoded straight into their columns of the rows
+        :meth:`_add_rows` cuts into chunks (no per-topic batch, no copy of it).
+        Returns False (nothing done) when the rows are not in log-time order."""
+        log, pub = self._times(log_time_ns, t)
+        n = log.shape[0]
+        if n == 0 or t.shape != (n,) or not _sorted_times(log):
+            return False
+        cids = [self._topic_channel[topic] for topic, _f, _kw in jobs]
+        lays = []
+        for topic, _f, kw in jobs:
+            spec = rc.spec_for(topic, self._msgtype(topic))
+            lays.append(rc.layout(spec.msgtype, 2, kw.get("frame_id", rc.DEFAULT_FRAME_ID)))
+        widths = [_MSG_HEADER + lay.size for lay in lays]
+        cols = np.cumsum([0, *widths[:-1]]).tolist()
+        row = bytearray()
+        for cid, lay in zip(cids, lays, strict=True):
+            row += struct.pack("<BQH", Opcode.MESSAGE, _MSG_HEADER - 9 + lay.size, cid)
+            row += bytes(_MSG_HEADER - 11) + rc.template(lay)
+        width = len(row)
+        snapshot = self._snapshot()
+        try:
+            mat = np.empty((n, width), np.uint8)
+            mat[:] = np.frombuffer(row, np.uint8)
+            for (topic, fields, kw), cid, lay, c in zip(jobs, cids, lays, cols, strict=True):
+                head = mat.view(_head_dtype(c, width))[:, 0]
+                head["seq"] = (np.arange(n, dtype=np.int64) + self._channel_seq[cid]) & 0xFFFFFFFF
+                head["log"] = log
+                head["pub"] = pub
+                out = mat.view(_shifted(lay.dtype, c + _MSG_HEADER, width))[:, 0]
+                rc.encode(topic, t, fields, units, msgtype=self._msgtype(topic), out=out, **kw)
+            self._add_rows([(cid, log) for cid in cids], mat, cols)
+            for cid in cids:
+                self._channel_seq[cid] = (self._channel_seq[cid] + n) & 0xFFFFFFFF
+        except BaseException:
+            self._restore(snapshot)
+            raise
+        self._timed_flush()
+        return True
+
+    def _timed_flush(self) -> None:
+        if (
+            self.flush_interval_s is not None
+            and time.monotonic() - self._last_flush >= self.flush_interval_s
+        ):
+            self.flush()
 
     def _times(self, log_time_ns: Any, publish_time_ns: Any) -> tuple[np.ndarray, np.ndarray]:
         log = np.asarray(log_time_ns, dtype=np.int64).reshape(-1)
@@ -626,10 +700,10 @@ class McapLogWriter:
             mat[:, c + _MSG_HEADER : c + w] = m
         return mat, cols
 
-    def _add_rows(self, prepared: list, mats: list) -> None:
+    def _add_rows(self, channels: list[tuple[int, np.ndarray]], mat: np.ndarray, col: list) -> None:
         """The fast case of :meth:`_add_interleaved`: the records side by side, one row
-        per time (what a stable sort by log time gives), cut into chunks by rows."""
-        mat, col = self._row_records(prepared, mats)
+        per time (what a stable sort by log time gives), cut into chunks by rows.
+        ``channels``: (channel id, log times) of each column ``col`` of ``mat``."""
         width = mat.shape[1]
         n = mat.shape[0]
         start = 0
@@ -639,7 +713,7 @@ class McapLogWriter:
             rows = np.arange(stop - start, dtype=np.uint64) * np.uint64(width)
             entries = [
                 (cid, p_log[start:stop], rows + np.uint64(c))
-                for (cid, p_log, _pub, _p), c in zip(prepared, col, strict=True)
+                for (cid, p_log), c in zip(channels, col, strict=True)
             ]
             # a view, not a copy: ``mat`` is this call's own and never written again
             self._add_records(memoryview(mat[start:stop]).cast("B"), entries)

@@ -306,14 +306,24 @@ def layout(msgtype: str, ros_version: int = 2, frame_id: str | bytes = DEFAULT_F
     )
 
 
-def _new(lay: Layout, n: int, t_ns: np.ndarray, seq0: int = 0) -> np.ndarray:
-    """A zeroed batch with encapsulation, header stamp, strings (and ROS 1 seq) set."""
-    arr = np.zeros(n, dtype=lay.dtype)
-    if lay.ros_version == 2:
-        arr["_encap"] = (0, 1, 0, 0)
+def _new(
+    lay: Layout, n: int, t_ns: np.ndarray, seq0: int = 0, out: np.ndarray | None = None
+) -> np.ndarray:
+    """A zeroed batch with encapsulation, header stamp, strings (and ROS 1 seq) set.
+
+    ``out``: write into these rows instead (see :func:`encode_msgtype`); they already
+    hold :func:`template`, so only the stamps (and ROS 1 seq) are written."""
     t_ns = np.asarray(t_ns)
     if t_ns.shape != (n,):
         raise ValueError(f"t_ns must have shape ({n},), not {t_ns.shape}")
+    if out is None:
+        arr = np.zeros(n, dtype=lay.dtype)
+        if lay.ros_version == 2:
+            arr["_encap"] = (0, 1, 0, 0)
+    else:
+        if out.shape != (n,) or out.dtype.names != lay.dtype.names:
+            raise ValueError(f"out must be ({n},) rows of the {lay.msgtype} layout")
+        arr = out
     t = t_ns.astype(np.int64, copy=False)
     sec, nsec = np.divmod(t, 1_000_000_000)
     if n and (sec.min() < (0 if lay.ros_version == 1 else -(2**31)) or sec.max() >= 2**31):
@@ -322,11 +332,24 @@ def _new(lay: Layout, n: int, t_ns: np.ndarray, seq0: int = 0) -> np.ndarray:
     arr["header.stamp.nanosec"] = nsec
     if lay.ros_version == 1:
         arr["header.seq"] = (np.arange(n, dtype=np.int64) + seq0) & 0xFFFFFFFF
-    for path, value in lay.strings:
-        arr[path + _STRLEN] = len(value) + (1 if lay.ros_version == 2 else 0)
-        if value:
-            arr[path] = value
+    if out is None:
+        for path, value in lay.strings:
+            arr[path + _STRLEN] = len(value) + (1 if lay.ros_version == 2 else 0)
+            if value:
+                arr[path] = value
     return arr
+
+
+def template(lay: Layout) -> bytes:
+    """The bytes every message of ``lay`` starts from (zeros, encapsulation, strings):
+    what ``encode_msgtype(..., out=rows)`` expects ``rows`` to hold already."""
+    return _template(lay.msgtype, lay.ros_version, lay.strings)
+
+
+@lru_cache(maxsize=512)
+def _template(msgtype: str, ros_version: int, strings: tuple) -> bytes:
+    lay = layout(msgtype, ros_version, dict(strings)["header.frame_id"])
+    return _new(lay, 1, np.zeros(1, np.int64)).tobytes()
 
 
 # ---------------------------------------------------------------- payload helpers
@@ -641,6 +664,7 @@ def encode(
     seq0: int = 0,
     msgtype: str | None = None,
     covariances: Mapping[str, Any] | None = None,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Encode a batch for ``topic`` (see :data:`TOPICS`); returns the structured rows.
 
@@ -663,6 +687,7 @@ def encode(
         ros_version=ros_version,
         seq0=seq0,
         covariances=covariances,
+        out=out,
     )
 
 
@@ -688,17 +713,21 @@ def encode_msgtype(
     ros_version: int = 2,
     seq0: int = 0,
     covariances: Mapping[str, Any] | None = None,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Encode imupipe ``fields`` as ``msgtype`` messages (all fields it can carry).
 
     ``covariances``: values for the type's covariance fields (:data:`COVARIANCES`), e.g.
     from the source's messages; a value that is not provided (``-1`` first entry) is
-    still marked so where the field has no data."""
+    still marked so where the field has no data. ``out``: n rows with the fields of the
+    layout (a view into a wider record, e.g. the MCAP writer's chunk rows) that hold
+    :func:`template` already; the messages are written there, in place (no copy of
+    the batch), and ``out`` is returned."""
     units = units or {}
     t_ns = np.asarray(t_ns)
     n = t_ns.shape[0]
     lay = layout(msgtype, ros_version, frame_id)
-    arr = _new(lay, n, t_ns, seq0)
+    arr = _new(lay, n, t_ns, seq0, out)
     for name, value in (covariances or {}).items():
         if name in COVARIANCES.get(msgtype, ()):
             arr[name] = np.asarray(value, np.float64).reshape(arr[name].shape[1:])

@@ -3,6 +3,8 @@ channel metadata: checked with a re-implementation of ``mcap doctor``'s checks."
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -109,3 +111,55 @@ def test_sink_rows_of_several_topics_in_order(tmp_path, chunk_size):
     want = [(tp, int(x), i) for i, x in enumerate(t) for tp in ("/imu/data_raw", "/imu/mag")]
     assert got == want
     assert (chunks > 10) == (chunk_size == 900)
+
+
+@pytest.mark.parametrize("chunk_size", [1 << 20, 5000, 333])
+def test_sink_rows_encoded_in_place_are_the_general_paths_bytes(tmp_path, chunk_size):
+    """write_fields_multi encodes the topics straight into the chunk rows: the file is
+    byte for byte the one from the same messages encoded first and written with
+    write_multi (the general path), with frame ids, covariances and batch sizes that
+    do not divide the chunks."""
+    from imupipe.formats import ros_codec as rc
+
+    n = 1000
+    t = np.arange(n, dtype=np.int64) * 5_000_000 + 1_700_000_000_000_000_000
+    host = t + 17
+    rng = np.random.default_rng(3)
+    dcm = rc.quat_to_matrix(rng.normal(size=(n, 4)))
+    fields = {
+        "accel": rng.random((n, 3)),
+        "gyro": rng.random((n, 3)),
+        "mag": rng.random((n, 3)),
+        "dcm": dcm,
+        "angles": rng.random((n, 3)),
+        "angles2": rng.random((n, 3)),
+    }
+    units = {"accel": "g", "gyro": "deg/s", "mag": "uT", "angles": "deg", "angles2": "deg"}
+    topics = {
+        "/imu/data": ("accel", "gyro", "dcm"),
+        "/imu/mag": ("mag",),
+        "/imupipe/attitude": ("dcm", "angles", "angles2"),
+    }
+    extras = {
+        "/imu/data": {
+            "frame_id": "board",
+            "covariances": {"angular_velocity_covariance": [1e-3] * 9},
+        },
+        "/imu/mag": {"frame_id": ""},
+    }
+    fast, slow = tmp_path / "fast.mcap", tmp_path / "slow.mcap"
+    cuts = [0, 1, 170, 171, 600, n]
+    with McapLogWriter(fast, chunk_size=chunk_size, flush_interval_s=None) as w:
+        for a, b in itertools.pairwise(cuts):
+            items = [(tp, {f: fields[f][a:b] for f in fs}) for tp, fs in topics.items()]
+            w.write_fields_multi(items, t[a:b], units, log_time_ns=host[a:b], extras=extras)
+    with McapLogWriter(slow, chunk_size=chunk_size, flush_interval_s=None) as w:
+        for a, b in itertools.pairwise(cuts):
+            parts = []
+            for tp, fs in topics.items():
+                kw = {"frame_id": rc.DEFAULT_FRAME_ID, **extras.get(tp, {})}
+                rows = rc.encode(tp, t[a:b], {f: fields[f][a:b] for f in fs}, units, **kw)
+                parts.append((tp, host[a:b], t[a:b], rows))
+            w.write_multi(parts)
+    assert fast.read_bytes() == slow.read_bytes()
+    assert doctor(fast) == []

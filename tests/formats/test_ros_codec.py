@@ -131,6 +131,37 @@ def test_encode_byte_exact_vs_rosbags(data, topic, ros_version, frame_id):
 
 @pytest.mark.parametrize("ros_version", [1, 2])
 @pytest.mark.parametrize("topic", list(rc.TOPICS))
+@pytest.mark.parametrize("frame_id", ["", "imu_link"])
+def test_encode_into_wider_rows_is_the_same_bytes(data, topic, ros_version, frame_id):
+    """``out=``: the messages written in place into their columns of wider rows (the
+    MCAP writer's records), byte for byte what the plain encode gives."""
+    t, fields, units = topic_fields(topic, data)
+    want = rc.as_payload_matrix(
+        rc.encode(topic, t, fields, units, frame_id=frame_id, ros_version=ros_version)
+    )
+    lay = rc.layout(rc.TOPICS[topic].msgtype, ros_version, frame_id)
+    size, left, width = lay.size, 5, lay.size + 11
+    rows = np.full((N, width), 0xAB, np.uint8)
+    rows[:, left : left + size] = np.frombuffer(rc.template(lay), np.uint8)
+    dt = np.dtype(
+        {
+            "names": list(lay.dtype.names),
+            "formats": [lay.dtype.fields[k][0] for k in lay.dtype.names],
+            "offsets": [lay.dtype.fields[k][1] + left for k in lay.dtype.names],
+            "itemsize": width,
+        }
+    )
+    out = rows.view(dt)[:, 0]
+    got = rc.encode(topic, t, fields, units, frame_id=frame_id, ros_version=ros_version, out=out)
+    assert got is out
+    assert np.array_equal(rows[:, left : left + size], want)
+    assert (rows[:, :left] == 0xAB).all() and (rows[:, left + size :] == 0xAB).all()
+    with pytest.raises(ValueError, match="out must be"):
+        rc.encode(topic, t[:3], fields, units, ros_version=ros_version, out=out)
+
+
+@pytest.mark.parametrize("ros_version", [1, 2])
+@pytest.mark.parametrize("topic", list(rc.TOPICS))
 def test_decode_matches_rosbags(data, topic, ros_version):
     t, fields, units = topic_fields(topic, data)
     spec = rc.TOPICS[topic]
