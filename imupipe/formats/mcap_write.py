@@ -35,12 +35,15 @@ Durability and atomic output:
   without summary. :meth:`abort` also leaves ``temp_path`` (``keep=False``
   deletes it).
 
-Threads. With ``background=True`` (the default) a closed chunk is compressed, checked
-(CRC) and written on one background thread, in order with every other record: zstd,
-lz4 and zlib release the GIL, so on a second core the compression runs beside the
-caller's next batch. At most :attr:`McapLogWriter.MAX_PENDING_CHUNKS` chunks wait, so
-memory stays bounded; an error on that thread is raised by the next write or by
-:meth:`close`; :meth:`flush` returns once everything is on its way to the disk.
+Threads. With ``background=True`` (the default) a closed chunk is checked (CRC) and
+compressed on one of ``compress_threads`` threads (2), several chunks at once, and
+written by one more thread in order with every other record: zstd, lz4 and zlib
+release the GIL, so the compression runs beside the caller's next batches, and a
+chunk's bytes do not depend on the thread that compressed it (each has its own codec
+context with the same settings). At most :attr:`McapLogWriter.MAX_PENDING_CHUNKS`
+chunks wait, so memory stays bounded; an error on those threads is raised by the next
+write or by :meth:`close`; :meth:`flush` returns once everything is on its way to the
+disk.
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ import collections
 import contextlib
 import os
 import struct
+import threading
 import time
 import zlib
 from collections.abc import Callable, Mapping, Sequence
@@ -57,7 +61,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from functools import lru_cache
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
 from mcap.data_stream import RecordBuilder
@@ -137,11 +141,26 @@ def _shifted(dtype: np.dtype, base: int, width: int) -> np.dtype:
     )
 
 
+class _Packed(NamedTuple):
+    """A chunk ready to be written (:meth:`McapLogWriter._pack_chunk`)."""
+
+    head: bytes  # the chunk record up to its compressed records
+    comp: bytes  # the compressed records
+    indexes: list[tuple[int, bytes]]  # (channel id, message index record)
+    size: int  # uncompressed
+    t_min: int
+    t_max: int
+
+
 def _sorted_times(t: np.ndarray) -> bool:
     return bool(len(t) < 2 or (t[1:] >= t[:-1]).all())
 
 
-def _compressor(compression: str | CompressionType, level: int | None):
+def _compressor(
+    compression: str | CompressionType, level: int | None
+) -> tuple[str, Callable[[], Callable[[Any], bytes]] | None]:
+    """The codec's name and a factory of compress functions (one per thread: a zstd
+    context must not be used by two threads at once); None for no compression."""
     if isinstance(compression, CompressionType):
         compression = {
             CompressionType.NONE: "",
@@ -154,12 +173,13 @@ def _compressor(compression: str | CompressionType, level: int | None):
     if compression == "zstd":
         import zstandard
 
-        return "zstd", zstandard.ZstdCompressor(level=1 if level is None else level).compress
+        zlevel = 1 if level is None else level
+        return "zstd", lambda: zstandard.ZstdCompressor(level=zlevel).compress
     if compression == "lz4":
         import lz4.frame
 
         lvl = 0 if level is None else level
-        return "lz4", lambda data: lz4.frame.compress(data, compression_level=lvl)
+        return "lz4", lambda: lambda data: lz4.frame.compress(data, compression_level=lvl)
     raise ValueError(f"unknown MCAP chunk compression {compression!r} (zstd, lz4 or none)")
 
 
@@ -187,7 +207,8 @@ class McapLogWriter:
         flush_interval_s: close the current chunk and flush the file at the first write
             after this many seconds (``None``: only when a chunk is full).
         fsync: ``os.fsync`` after each flush (survives power loss, costs latency).
-        background: compress and write chunks on a background thread (see Threads).
+        background: compress and write chunks on background threads (see Threads).
+        compress_threads: chunks compressed at once with ``background`` (see Threads).
         overwrite: replace an existing ``path`` (a stale temporary file is never
             touched).
         library: the header's library string.
@@ -206,21 +227,27 @@ class McapLogWriter:
         library: str = LIBRARY,
         profile: str = "ros2",
         background: bool = True,
+        compress_threads: int = 2,
     ) -> None:
         self.path = Path(path)
         self.temp_path: Path | None = None  # created by open()
         if chunk_size <= 0:
             raise ValueError("chunk_size must be positive")
         self.chunk_size = int(chunk_size)
-        self.compression, self._compress = _compressor(compression, compression_level)
+        self.compression, self._make_compress = _compressor(compression, compression_level)
+        self._local = threading.local()  # each thread's compress function
         self.flush_interval_s = flush_interval_s
         self.fsync = fsync
         self.overwrite = overwrite
         self.library = library
         self.profile = profile
         self.background = background
-        self._pool: ThreadPoolExecutor | None = None
-        self._jobs: collections.deque[Future] = collections.deque()
+        if compress_threads < 1:
+            raise ValueError("compress_threads must be at least 1")
+        self.compress_threads = int(compress_threads)
+        self._pool: ThreadPoolExecutor | None = None  # the ordered writes
+        self._zpool: ThreadPoolExecutor | None = None  # chunk compression, out of order
+        self._jobs: collections.deque[tuple[Future, bool]] = collections.deque()
 
         self._f: BinaryIO | None = None
         self._closed = False
@@ -246,6 +273,7 @@ class McapLogWriter:
         self._chunk_t_min = 0
         self._chunk_t_max = 0
         self._last_flush = time.monotonic()
+        self._kicked = 0  # the file is written back up to here (:meth:`_kick_writeback`)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -261,6 +289,10 @@ class McapLogWriter:
         self._f, self.temp_path = outputs.open_temp(self.path, buffering=-1)
         if self.background:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"mcap {self.path.name}")
+            if self._make_compress is not None and self.compress_threads > 1:
+                self._zpool = ThreadPoolExecutor(
+                    self.compress_threads, thread_name_prefix=f"mcap zip {self.path.name}"
+                )
         b = RecordBuilder()
         Header(profile=self.profile, library=self.library).write(b)
         self._emit(MAGIC + b.end())
@@ -273,7 +305,7 @@ class McapLogWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         # Let the background thread finish what it was given: only then does _torn say
         # whether a write was interrupted (an interrupt of this thread cannot tear those).
-        futures.wait(self._jobs)
+        futures.wait([job for job, _chunk in self._jobs])
         if exc_type is None or not self._torn:
             self.close()
         else:
@@ -871,19 +903,20 @@ class McapLogWriter:
 
     # ----------------------------------------------------------- background jobs
 
-    #: chunks that may wait for the background thread before a write blocks
+    #: chunks that may wait for the background threads before a write blocks
     MAX_PENDING_CHUNKS = 4
 
-    def _submit(self, job: Callable[..., None], *args: Any) -> None:
-        """Run ``job`` now, or queue it behind the earlier ones on the background thread."""
+    def _submit(self, job: Callable[..., None], *args: Any, chunk: bool = False) -> None:
+        """Run ``job`` now, or queue it behind the earlier ones on the background thread
+        (``chunk``: it holds a chunk, counted against :attr:`MAX_PENDING_CHUNKS`)."""
         if self._pool is None:
             job(*args)
             return
-        while self._jobs and self._jobs[0].done():
-            self._jobs.popleft().result()  # raises the thread's error here
-        self._jobs.append(self._pool.submit(self._run_job, job, args))
-        while len(self._jobs) > self.MAX_PENDING_CHUNKS:
-            self._jobs.popleft().result()
+        while self._jobs and self._jobs[0][0].done():
+            self._jobs.popleft()[0].result()  # raises the thread's error here
+        self._jobs.append((self._pool.submit(self._run_job, job, args), chunk))
+        while sum(c for _j, c in self._jobs) > self.MAX_PENDING_CHUNKS:
+            self._jobs.popleft()[0].result()
 
     def _run_job(self, job: Callable[..., None], args: tuple) -> None:
         if not self._torn:  # nothing is written after a failed write
@@ -894,7 +927,7 @@ class McapLogWriter:
         error: BaseException | None = None
         while self._jobs:
             try:
-                self._jobs.popleft().result()
+                self._jobs.popleft()[0].result()
             except BaseException as exc:
                 error = error or exc
         if error is not None:
@@ -904,6 +937,9 @@ class McapLogWriter:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
+        if self._zpool is not None:
+            self._zpool.shutdown(wait=True)
+            self._zpool = None
 
     # ------------------------------------------------------------------- internals
 
@@ -939,13 +975,23 @@ class McapLogWriter:
         self._pending = 0
         self._pending_msgs = 0
         self._index = {}
-        self._submit(self._write_chunk, *job)
+        if self._zpool is not None:  # compressed beside the others, written in order
+            self._submit(self._write_chunk, self._zpool.submit(self._pack_chunk, *job), chunk=True)
+        else:
+            self._submit(self._write_chunk, job, chunk=True)
 
-    def _write_chunk(self, blocks: list[bytes], index: dict, t_min: int, t_max: int) -> None:
-        assert self._f is not None
-        data = b"".join(blocks)
+    def _pack_chunk(self, blocks: list, index: dict, t_min: int, t_max: int) -> _Packed:
+        """A chunk record and its message indexes, but for the file offsets: CRC and
+        compression (both release the GIL), on any thread."""
+        data = blocks[0] if len(blocks) == 1 else b"".join(blocks)
         crc = zlib.crc32(data)
-        comp = self._compress(data) if self._compress else data
+        if self._make_compress is None:
+            comp = data
+        else:
+            compress = getattr(self._local, "compress", None)
+            if compress is None:
+                compress = self._local.compress = self._make_compress()
+            comp = compress(data)
         cname = self.compression.encode()
         head = struct.pack(
             "<BQQQQI",
@@ -957,11 +1003,7 @@ class McapLogWriter:
             crc,
         ) + struct.pack(f"<I{len(cname)}sQ", len(cname), cname, len(comp))
         # message indexes, one per channel, sorted by log time
-        idx_parts: list[bytes] = []
-        idx_offsets: dict[int, int] = {}
-        chunk_start = self._f.tell()
-        chunk_len = len(head) + len(comp)
-        pos = chunk_start + chunk_len
+        indexes: list[tuple[int, bytes]] = []
         for cid, pieces in index.items():
             t = np.concatenate([p[0] for p in pieces]).astype(np.uint64)
             o = np.concatenate([p[1] for p in pieces]).astype(np.uint64)
@@ -971,26 +1013,55 @@ class McapLogWriter:
             pairs[:, 1] = o[order]
             body = pairs.tobytes()
             rec = struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 2 + 4 + len(body), cid, len(body))
+            indexes.append((cid, rec + body))
+        return _Packed(head, comp, indexes, len(data), t_min, t_max)
+
+    def _write_chunk(self, job: Future | tuple) -> None:
+        """Write a chunk (packed here, or by the compression threads) where the file is."""
+        assert self._f is not None
+        p = job.result() if isinstance(job, Future) else self._pack_chunk(*job)
+        chunk_start = self._f.tell()
+        chunk_len = len(p.head) + len(p.comp)
+        pos = chunk_start + chunk_len
+        idx_offsets: dict[int, int] = {}
+        for cid, rec in p.indexes:
             idx_offsets[cid] = pos
-            idx_parts.append(rec)
-            idx_parts.append(body)
-            pos += len(rec) + len(body)
+            pos += len(rec)
         self._torn = True  # until the chunk is written *and* indexed
-        self._f.write(b"".join([head, comp, *idx_parts]))
+        self._f.write(p.head)
+        self._f.write(p.comp)
+        self._f.write(b"".join(rec for _cid, rec in p.indexes))
+        if pos - self._kicked >= self.KICK_BYTES:
+            self._kick_writeback(pos)
         self._chunk_indexes.append(
             ChunkIndex(
-                message_start_time=t_min,
-                message_end_time=t_max,
+                message_start_time=p.t_min,
+                message_end_time=p.t_max,
                 chunk_start_offset=chunk_start,
                 chunk_length=chunk_len,
                 message_index_offsets=idx_offsets,
                 message_index_length=pos - chunk_start - chunk_len,
                 compression=self.compression,
-                compressed_size=len(comp),
-                uncompressed_size=len(data),
+                compressed_size=len(p.comp),
+                uncompressed_size=p.size,
             )
         )
         self._torn = False
+
+    #: bytes written between two write-back hints (:meth:`_kick_writeback`)
+    KICK_BYTES = 16 << 20
+
+    def _kick_writeback(self, end: int) -> None:
+        """Ask the kernel to start writing back the file up to ``end`` (``posix_fadvise``
+        does not wait), so that the fsync of the rename at :meth:`close` does not find
+        the whole file still in memory (as the CSV writer does)."""
+        advise = getattr(os, "posix_fadvise", None)
+        assert self._f is not None
+        if advise is not None:
+            with contextlib.suppress(OSError):
+                self._f.flush()
+                advise(self._f.fileno(), self._kicked, end - self._kicked, os.POSIX_FADV_DONTNEED)
+        self._kicked = end
 
     def _write_summary(self) -> None:
         assert self._f is not None

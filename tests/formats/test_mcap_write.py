@@ -347,15 +347,33 @@ def test_validation_errors(tmp_path):
             w.add_channel("/imu/temperature", "sensor_msgs/msg/Imu")
 
 
-def test_background_thread_writes_the_same_bytes(tmp_path, streams):
-    """Chunks compressed on the background thread land in order: the file is the same
-    byte for byte as one written on the caller's thread."""
-    a = write_all(tmp_path / "bg.mcap", streams, chunk_size=16 * 1024, flush_interval_s=None)
-    b = write_all(
-        tmp_path / "fg.mcap", streams, chunk_size=16 * 1024, flush_interval_s=None,
-        background=False,
-    )  # fmt: skip
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_background_thread_writes_the_same_bytes(tmp_path, streams, compression, threads):
+    """Chunks compressed on the background threads (several at once) land in order:
+    the file is the same byte for byte as one written on the caller's thread."""
+    kw = {"chunk_size": 16 * 1024, "flush_interval_s": None, "compression": compression}
+    a = write_all(tmp_path / "bg.mcap", streams, compress_threads=threads, **kw)
+    b = write_all(tmp_path / "fg.mcap", streams, background=False, **kw)
     assert a.read_bytes() == b.read_bytes()
+    with open(a, "rb") as f:
+        assert len(make_reader(f).get_summary().chunk_indexes) > 10
+
+
+def test_the_writer_starts_the_write_back_as_it_goes(tmp_path, streams, monkeypatch):
+    import os
+
+    if not hasattr(os, "posix_fadvise"):
+        pytest.skip("os.posix_fadvise exists only on Linux and some Unixes; elsewhere the writer has no write-back hint to give")
+    calls = []
+    real = os.posix_fadvise
+    monkeypatch.setattr(os, "posix_fadvise", lambda *a: (calls.append(a[1:3]), real(*a))[1])
+    monkeypatch.setattr(McapLogWriter, "KICK_BYTES", 20_000)
+    path = write_all(tmp_path / "k.mcap", streams, chunk_size=16 * 1024, flush_interval_s=None)
+    ends = [a + n for a, n in calls]
+    assert len(calls) > 3 and calls[0][0] == 0
+    assert [a for a, _n in calls[1:]] == ends[:-1]  # one range after the other
+    assert all(n >= 20_000 for _a, n in calls) and ends[-1] <= path.stat().st_size
 
 
 def test_an_error_on_the_background_thread_reaches_the_caller(tmp_path, streams):
@@ -365,7 +383,7 @@ def test_an_error_on_the_background_thread_reaches_the_caller(tmp_path, streams)
     def broken(data):
         raise OSError("disk full")
 
-    w._compress = broken
+    w._make_compress = lambda: broken  # every compression thread's codec
     with pytest.raises(OSError, match="disk full"):
         for i in range(0, N, 100):
             w.write_fields(
