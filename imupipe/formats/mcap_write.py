@@ -35,15 +35,18 @@ Durability and atomic output:
   without summary. :meth:`abort` also leaves ``temp_path`` (``keep=False``
   deletes it).
 
-Threads. With ``background=True`` (the default) a closed chunk is checked (CRC) and
-compressed on one of ``compress_threads`` threads (2), several chunks at once, and
-written by one more thread in order with every other record: zstd, lz4 and zlib
-release the GIL, so the compression runs beside the caller's next batches, and a
-chunk's bytes do not depend on the thread that compressed it (each has its own codec
-context with the same settings). At most :attr:`McapLogWriter.MAX_PENDING_CHUNKS`
-chunks wait, so memory stays bounded; an error on those threads is raised by the next
-write or by :meth:`close`; :meth:`flush` returns once everything is on its way to the
-disk.
+Threads. With ``background=True`` (the default) a closed chunk is checked (CRC),
+compressed and written on a background thread, in order with every other record:
+zstd, lz4 and zlib release the GIL, so on a second core the compression runs beside
+the caller's next batch. When that thread is behind (:attr:`McapLogWriter.BEHIND`
+chunks wait), the caller compresses the next chunk itself rather than wait, and hands
+it over to be written in order: so both cores compress when compression is what limits
+the speed, and the caller's core is not shared with a second compression thread when
+it is not. A chunk's bytes do not depend on the thread that compressed it (each has
+its own codec context with the same settings). At most
+:attr:`McapLogWriter.MAX_PENDING_CHUNKS` chunks wait, so memory stays bounded; an
+error on that thread is raised by the next write or by :meth:`close`; :meth:`flush`
+returns once everything is on its way to the disk.
 """
 
 from __future__ import annotations
@@ -208,7 +211,6 @@ class McapLogWriter:
             after this many seconds (``None``: only when a chunk is full).
         fsync: ``os.fsync`` after each flush (survives power loss, costs latency).
         background: compress and write chunks on background threads (see Threads).
-        compress_threads: chunks compressed at once with ``background`` (see Threads).
         overwrite: replace an existing ``path`` (a stale temporary file is never
             touched).
         library: the header's library string.
@@ -227,7 +229,6 @@ class McapLogWriter:
         library: str = LIBRARY,
         profile: str = "ros2",
         background: bool = True,
-        compress_threads: int = 2,
     ) -> None:
         self.path = Path(path)
         self.temp_path: Path | None = None  # created by open()
@@ -242,11 +243,7 @@ class McapLogWriter:
         self.library = library
         self.profile = profile
         self.background = background
-        if compress_threads < 1:
-            raise ValueError("compress_threads must be at least 1")
-        self.compress_threads = int(compress_threads)
         self._pool: ThreadPoolExecutor | None = None  # the ordered writes
-        self._zpool: ThreadPoolExecutor | None = None  # chunk compression, out of order
         self._jobs: collections.deque[tuple[Future, bool]] = collections.deque()
 
         self._f: BinaryIO | None = None
@@ -289,10 +286,6 @@ class McapLogWriter:
         self._f, self.temp_path = outputs.open_temp(self.path, buffering=-1)
         if self.background:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"mcap {self.path.name}")
-            if self._make_compress is not None and self.compress_threads > 1:
-                self._zpool = ThreadPoolExecutor(
-                    self.compress_threads, thread_name_prefix=f"mcap zip {self.path.name}"
-                )
         b = RecordBuilder()
         Header(profile=self.profile, library=self.library).write(b)
         self._emit(MAGIC + b.end())
@@ -903,8 +896,15 @@ class McapLogWriter:
 
     # ----------------------------------------------------------- background jobs
 
-    #: chunks that may wait for the background threads before a write blocks
+    #: chunks that may wait for the background thread before a write blocks
     MAX_PENDING_CHUNKS = 4
+    #: chunks waiting for the background thread from which on the caller compresses
+    #: the next one itself (see Threads)
+    BEHIND = 2
+
+    def _backlog(self) -> int:
+        """Chunks handed to the background thread and not written yet."""
+        return sum(chunk and not job.done() for job, chunk in self._jobs)
 
     def _submit(self, job: Callable[..., None], *args: Any, chunk: bool = False) -> None:
         """Run ``job`` now, or queue it behind the earlier ones on the background thread
@@ -937,9 +937,6 @@ class McapLogWriter:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
-        if self._zpool is not None:
-            self._zpool.shutdown(wait=True)
-            self._zpool = None
 
     # ------------------------------------------------------------------- internals
 
@@ -963,22 +960,23 @@ class McapLogWriter:
         if self._pending_msgs == 0:
             return
         assert self._f is not None
+        lo, hi = self._chunk_t_min, self._chunk_t_max
+        job: _Packed | tuple = (self._blocks, self._index, lo, hi)
+        if self._pool is not None and self._backlog() >= self.BEHIND:
+            # the thread is behind: compress here rather than wait (before the chunk
+            # is accounted for, so that an error leaves it pending)
+            job = self._pack_chunk(*job)
         for cid, pieces in self._index.items():
             self._counts[cid] += sum(len(p[0]) for p in pieces)
         self._message_count += self._pending_msgs
-        lo, hi = self._chunk_t_min, self._chunk_t_max
         self._t_min = lo if self._t_min is None else min(self._t_min, lo)
         self._t_max = hi if self._t_max is None else max(self._t_max, hi)
         self._chunks_closed += 1
-        job = (self._blocks, self._index, lo, hi)
         self._blocks = []
         self._pending = 0
         self._pending_msgs = 0
         self._index = {}
-        if self._zpool is not None:  # compressed beside the others, written in order
-            self._submit(self._write_chunk, self._zpool.submit(self._pack_chunk, *job), chunk=True)
-        else:
-            self._submit(self._write_chunk, job, chunk=True)
+        self._submit(self._write_chunk, job, chunk=True)
 
     def _pack_chunk(self, blocks: list, index: dict, t_min: int, t_max: int) -> _Packed:
         """A chunk record and its message indexes, but for the file offsets: CRC and
@@ -1016,10 +1014,10 @@ class McapLogWriter:
             indexes.append((cid, rec + body))
         return _Packed(head, comp, indexes, len(data), t_min, t_max)
 
-    def _write_chunk(self, job: Future | tuple) -> None:
-        """Write a chunk (packed here, or by the compression threads) where the file is."""
+    def _write_chunk(self, job: _Packed | tuple) -> None:
+        """Write a chunk (packed here, or already by the caller) where the file is."""
         assert self._f is not None
-        p = job.result() if isinstance(job, Future) else self._pack_chunk(*job)
+        p = job if isinstance(job, _Packed) else self._pack_chunk(*job)
         chunk_start = self._f.tell()
         chunk_len = len(p.head) + len(p.comp)
         pos = chunk_start + chunk_len

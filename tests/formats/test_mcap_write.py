@@ -348,23 +348,71 @@ def test_validation_errors(tmp_path):
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
-@pytest.mark.parametrize("threads", [1, 2, 3])
-def test_background_thread_writes_the_same_bytes(tmp_path, streams, compression, threads):
-    """Chunks compressed on the background threads (several at once) land in order:
-    the file is the same byte for byte as one written on the caller's thread."""
+@pytest.mark.parametrize("behind", [0, 2, 1000])
+def test_background_thread_writes_the_same_bytes(
+    tmp_path, streams, monkeypatch, compression, behind
+):
+    """Chunks compressed on the background thread, or by the caller when that thread is
+    behind (``BEHIND`` 0: always), land in order: the file is the same byte for byte as
+    one written on the caller's thread alone."""
+    import threading
+
+    where = []
+    real = McapLogWriter._pack_chunk
+
+    def spy(self, *a):
+        where.append(threading.current_thread() is threading.main_thread())
+        return real(self, *a)
+
+    monkeypatch.setattr(McapLogWriter, "_pack_chunk", spy)
+    monkeypatch.setattr(McapLogWriter, "BEHIND", behind)
     kw = {"chunk_size": 16 * 1024, "flush_interval_s": None, "compression": compression}
-    a = write_all(tmp_path / "bg.mcap", streams, compress_threads=threads, **kw)
+    a = write_all(tmp_path / "bg.mcap", streams, **kw)
+    if behind == 0:
+        assert all(where)
+    elif behind == 1000:
+        assert not any(where)
     b = write_all(tmp_path / "fg.mcap", streams, background=False, **kw)
     assert a.read_bytes() == b.read_bytes()
     with open(a, "rb") as f:
         assert len(make_reader(f).get_summary().chunk_indexes) > 10
 
 
+def test_a_failed_compression_by_the_caller_leaves_the_chunk_pending(tmp_path, streams):
+    """The caller compresses a chunk (the thread is behind) and fails: the error reaches
+    the caller, the batch is not written and nothing of it is counted; what comes after
+    is written and counted as usual."""
+    t, phys, units, _ = streams
+    path = tmp_path / "x.mcap"
+    w = McapLogWriter(path, chunk_size=4096)
+    w.BEHIND = 0  # the caller compresses every chunk
+    make = w._make_compress
+
+    def broken(data):
+        raise OSError("no memory for the codec")
+
+    w._make_compress = lambda: broken
+    part = {k: v[:100] for k, v in phys.items()}
+    with pytest.raises(OSError, match="no memory"):
+        w.write_fields("/imu/data", t[:100], part, units)
+    assert w.message_count == 0 and not w._chunk_indexes
+    w._make_compress = make
+    w._local = type(w._local)()  # a fresh codec for the caller's thread
+    w.write_fields("/imu/data", t[100:200], {k: v[100:200] for k, v in phys.items()}, units)
+    w.close()
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.message_count == 100
+        assert [m.log_time for _s, _c, m in reader.iter_messages()] == t[100:200].tolist()
+
+
 def test_the_writer_starts_the_write_back_as_it_goes(tmp_path, streams, monkeypatch):
     import os
 
     if not hasattr(os, "posix_fadvise"):
-        pytest.skip("os.posix_fadvise exists only on Linux and some Unixes; elsewhere the writer has no write-back hint to give")
+        pytest.skip(
+            "os.posix_fadvise exists only on Linux and some Unixes; elsewhere the writer has no write-back hint to give"
+        )
     calls = []
     real = os.posix_fadvise
     monkeypatch.setattr(os, "posix_fadvise", lambda *a: (calls.append(a[1:3]), real(*a))[1])
