@@ -5,8 +5,7 @@ section when one exists and fails (``KeyError``) on valid chunk-indexed files wh
 summary does not repeat the channels/schemas (112 of the 416 conformance files), and
 for unindexed files it sorts messages in memory by default. This module reads the
 file front to back instead, holding at most one chunk (compressed + decompressed) and
-a small read buffer in memory (:meth:`McapScan.iter_blocks`: also the next chunk, which
-a thread decompresses meanwhile), and yields messages in file order.
+a small read buffer in memory, and yields messages in file order.
 
 Robustness:
 
@@ -44,7 +43,6 @@ import struct
 import warnings as _warnings
 import zlib
 from collections.abc import Iterable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
 from typing import IO, Any
 
 import lz4.frame
@@ -115,24 +113,6 @@ DEFAULT_MAX_RECORD_SIZE = 64 << 20
 MAX_OTHER_RECORDS = 100_000
 
 
-_CODECS = ("", "zstd", "lz4")  # chunk compressions read
-
-
-def _inflate(comp: str, src: memoryview, usize: int, check: bool) -> tuple[bytes, int | None]:
-    """A chunk's records, decompressed (at most ``usize`` bytes), and their CRC if
-    ``check``: pure arithmetic, run here or on the read-ahead thread."""
-    if comp == "":
-        data = bytes(src)
-    elif comp == "zstd":
-        fcs = zstandard.frame_content_size(src)
-        if fcs > usize:
-            raise ValueError(f"zstd frame holds {fcs} bytes, chunk says {usize}")
-        data = zstandard.ZstdDecompressor().decompress(src, max_output_size=usize)
-    else:
-        data = lz4.frame.LZ4FrameDecompressor().decompress(src, max_length=usize + 1)
-    return data, zlib.crc32(data) if check else None
-
-
 _SUMMARY_MAX = 256 << 20  # a summary section claiming more is not read
 # records always loaded, however large (the others are skipped past _SKIP_THRESHOLD)
 _NEEDED = frozenset(
@@ -199,9 +179,6 @@ class McapScan:
         self._warn = warn
         self._max_record = max_record_size
         self._blocks = False  # set by the first iteration: iter_blocks() or not
-        #: the next chunk's decompression, started on a thread (:meth:`_inflate_ahead`)
-        self._ahead: tuple[int, Future] | None = None
-        self._ahead_pool: ThreadPoolExecutor | None = None
 
         self.truncated = False
         self.truncated_at: int | None = None
@@ -376,10 +353,6 @@ class McapScan:
         return got
 
     def _close(self) -> None:
-        self._ahead = None
-        if self._ahead_pool is not None:
-            self._ahead_pool.shutdown(wait=True, cancel_futures=True)
-            self._ahead_pool = None
         if self._owns and self._f is not None:
             try:
                 self._f.close()
@@ -582,17 +555,22 @@ class McapScan:
             )
             self._lose(rec_off, _start, _stop, "too large")
             return None
-        ahead, self._ahead = self._ahead, None
-        if comp not in _CODECS:
-            self._problem(f"Chunk at byte {rec_off} uses unsupported compression {comp!r}")
-            self._lose(rec_off, _start, _stop, "unsupported compression")
-            return None
-        check = self._validate_crc and crc != 0
         try:
-            if ahead is not None and ahead[0] == rec_off:
-                data, actual = ahead[1].result()  # decompressed beside the last chunk
+            if comp == "":
+                data = buf[p : p + rlen]
+            elif comp == "zstd":
+                src = memoryview(buf)[p : p + rlen]
+                fcs = zstandard.frame_content_size(src)
+                if fcs > usize:
+                    raise ValueError(f"zstd frame holds {fcs} bytes, chunk says {usize}")
+                data = zstandard.ZstdDecompressor().decompress(src, max_output_size=usize)
+            elif comp == "lz4":
+                src = memoryview(buf)[p : p + rlen]
+                data = lz4.frame.LZ4FrameDecompressor().decompress(src, max_length=usize + 1)
             else:
-                data, actual = _inflate(comp, memoryview(buf)[p : p + rlen], usize, check)
+                self._problem(f"Chunk at byte {rec_off} uses unsupported compression {comp!r}")
+                self._lose(rec_off, _start, _stop, "unsupported compression")
+                return None
         except Exception as e:  # zstd/lz4 raise their own error types
             self._problem(f"Chunk at byte {rec_off} does not decompress ({e}); skipped")
             self._lose(rec_off, _start, _stop, "does not decompress")
@@ -602,7 +580,8 @@ class McapScan:
                 f"Chunk at byte {rec_off}: {len(data)} bytes after decompression, "
                 f"header says {usize}"
             )
-        if check:
+        if self._validate_crc and crc != 0:
+            actual = zlib.crc32(data)
             if actual != crc:
                 self._problem(
                     f"Chunk at byte {rec_off} fails its CRC (stored {crc:#010x}, "
@@ -614,56 +593,6 @@ class McapScan:
             self._lose(rec_off, _start, _stop, "wrong size")
             return None  # no CRC to trust the records of a chunk of the wrong size
         return data
-
-    def _inflate_ahead(self, buf: bytes, base: int, pos: int) -> tuple[bytes, int, int]:
-        """Start decompressing (and checking) the next chunk on a thread: zstd, lz4 and
-        zlib release the GIL, so it runs beside the work on this chunk's messages. The
-        next chunk is found behind message indexes only, and read into ``buf`` when it
-        is not there yet (as the refill of :meth:`_run` does: returns the new ``buf``,
-        ``base`` and ``pos``); only from a regular file, which cannot make a reader
-        wait for data that a live stream has not sent yet. Only the arithmetic moves:
-        :meth:`_chunk_records` still judges the chunk."""
-        if self.file_size is None:
-            return buf, base, pos
-        at = pos  # the next record to look at
-        while True:
-            need = 9 if at + 9 > len(buf) else 9 + REC_HDR.unpack_from(buf, at)[1]
-            if at + need > len(buf):
-                if need > 9 + BLOCKS_MAX_CHUNK:
-                    return buf, base, pos
-                more = self._read(max(at + need - len(buf), _BLOCK))
-                if not more:
-                    return buf, base, pos
-                buf = buf[pos:] + more
-                base, at, pos = base + pos, at - pos, 0
-                continue
-            op, ln = REC_HDR.unpack_from(buf, at)
-            if op not in (OP_CHUNK, OP_MESSAGE_INDEX):
-                return buf, base, pos
-            end = at + 9 + ln
-            if op == OP_CHUNK:
-                break
-            at = end
-        try:
-            c = Cursor(buf, at + 9, end)
-            _start, _stop, usize, crc, clen = CHUNK_FIXED.unpack_from(buf, c._take(32))
-            comp = c.raw(clen).decode("utf-8", "replace")
-            rlen = c.u64()
-            p = c._take(rlen)
-        except (Malformed, struct.error):
-            return buf, base, pos
-        rec_off = base + at
-        if comp not in _CODECS or usize > min(self._max_record, BLOCKS_MAX_CHUNK):
-            return buf, base, pos
-        if self._topics is not None and not self._chunk_wanted(rec_off):
-            return buf, base, pos
-        if self._ahead_pool is None:
-            name = f"mcap read {os.path.basename(self.path or 'input')}"
-            self._ahead_pool = ThreadPoolExecutor(1, thread_name_prefix=name)
-        src = memoryview(buf)[p : p + rlen]
-        check = self._validate_crc and crc != 0
-        self._ahead = (rec_off, self._ahead_pool.submit(_inflate, comp, src, usize, check))
-        return buf, base, pos
 
     def _lose(self, rec_off: int, start: int | None, stop: int | None, reason: str) -> None:
         """Note a chunk whose messages were dropped: when and which topics (from the
@@ -934,8 +863,6 @@ class McapScan:
                     data = self._chunk_records(buf, body, end, rec_off)
                     pos = end
                     if data:
-                        if self._blocks:
-                            buf, base, pos = self._inflate_ahead(buf, base, pos)
                         yield from self._chunk_messages(data, rec_off, False)
                 elif op == OP_FOOTER:
                     consumed = self._footer(buf, base, pos, end)

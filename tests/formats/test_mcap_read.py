@@ -535,6 +535,7 @@ def _both_ways(data: bytes, **kw) -> None:
     assert blk.warnings == one.warnings
 
 
+
 @pytest.mark.parametrize("path", CONFORMANCE_FILES, ids=lambda p: p.stem)
 def test_blocks_see_the_same_messages_and_problems(path: Path):
     _both_ways(path.read_bytes())
@@ -551,40 +552,6 @@ def test_blocks_on_damaged_and_cut_files():
     for cut in range(0, len(data), 97):  # cut anywhere, inside chunks too
         _both_ways(data[:cut])
     _both_ways(data, topics=["/nothing"])
-
-
-@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4, None])
-def test_blocks_decompress_the_next_chunk_on_a_thread(monkeypatch, compression):
-    """iter_blocks() decompresses (and CRC-checks) the next chunk on a thread while the
-    caller works on this one: the same messages and problems, damaged and cut files
-    included; a stream that is not a regular file is never read ahead."""
-    import threading
-
-    from imupipe.formats import mcap_read
-
-    where: list[str] = []
-    real = mcap_read._inflate
-
-    def spy(*a):
-        where.append(threading.current_thread().name)
-        return real(*a)
-
-    monkeypatch.setattr(mcap_read, "_inflate", spy)
-    comp = CompressionType.NONE if compression is None else compression
-    data, _ = _write_mcap(2000, compression=comp, chunk_size=4096)
-    _both_ways(data)
-    ahead = sum(name.startswith("mcap read") for name in where)
-    # half the calls are the scan by message's, the other half all ahead but the first
-    assert ahead == len(where) // 2 - 1 and ahead > 10
-    corrupt = bytearray(data)
-    corrupt[len(data) // 2 : len(data) // 2 + 40] = bytes(40)  # a damaged chunk
-    for cut in (len(data) // 3, len(data) // 2 + 20, len(data) - 100):
-        _both_ways(bytes(corrupt[:cut]))
-    _both_ways(bytes(corrupt), topics=["/b"])
-    where.clear()
-    blocks = _flat(McapScan(_Unseekable(data), warn=False).iter_blocks())
-    assert blocks == _flat(scan_mcap(io.BytesIO(data)))
-    assert where and not any(name.startswith("mcap read") for name in where)
 
 
 def test_iterating_gives_messages_and_iter_blocks_gives_blocks():
