@@ -521,7 +521,6 @@ class McapLogWriter:
                     stop = self._add_variable(cid, seq0, start, log, pub, payloads)
                 start = stop
                 if self._pending >= self.chunk_size:
-                    self._finish_chunk()
                     self._flush_stream()
             self._channel_seq[cid] = (seq0 + n) & 0xFFFFFFFF
         except BaseException:
@@ -744,7 +743,6 @@ class McapLogWriter:
             self._add_records(memoryview(mat[start:stop]).cast("B"), entries)
             start = stop
             if self._pending >= self.chunk_size:
-                self._finish_chunk()
                 self._flush_stream()
 
     def _add_interleaved(self, prepared: list, recs: list) -> None:
@@ -788,7 +786,6 @@ class McapLogWriter:
             self._add_records(buf.tobytes(), entries)
             pos = stop
             if self._pending >= self.chunk_size:
-                self._finish_chunk()
                 self._flush_stream()
 
     def _snapshot(self) -> tuple:
@@ -880,12 +877,14 @@ class McapLogWriter:
         """Close the current chunk and flush the file (a crash now loses nothing)."""
         if self._f is None:
             return
-        self._finish_chunk()
         self._flush_stream()
         self._drain()
 
     def _flush_stream(self) -> None:
-        self._submit(self._flush_file)
+        """Close the pending chunk and flush the file after it: in the chunk's own job
+        (one job, one handover of the GIL per chunk), else in a job of its own."""
+        if not self._finish_chunk(flush=True):
+            self._submit(self._flush_file)
         self._last_flush = time.monotonic()
 
     def _flush_file(self) -> None:
@@ -954,11 +953,12 @@ class McapLogWriter:
         self._finish_chunk()
         self._emit(rec)
 
-    def _finish_chunk(self) -> None:
+    def _finish_chunk(self, flush: bool = False) -> bool:
         """Close the pending chunk: account for it here, compress and write it in order
-        (on the background thread when there is one)."""
+        (on the background thread when there is one), then flush the file if ``flush``.
+        Returns False if there was no chunk to close."""
         if self._pending_msgs == 0:
-            return
+            return False
         assert self._f is not None
         lo, hi = self._chunk_t_min, self._chunk_t_max
         job: _Packed | tuple = (self._blocks, self._index, lo, hi)
@@ -976,7 +976,8 @@ class McapLogWriter:
         self._pending = 0
         self._pending_msgs = 0
         self._index = {}
-        self._submit(self._write_chunk, job, chunk=True)
+        self._submit(self._write_chunk, job, flush, chunk=True)
+        return True
 
     def _pack_chunk(self, blocks: list, index: dict, t_min: int, t_max: int) -> _Packed:
         """A chunk record and its message indexes, but for the file offsets: CRC and
@@ -1014,8 +1015,9 @@ class McapLogWriter:
             indexes.append((cid, rec + body))
         return _Packed(head, comp, indexes, len(data), t_min, t_max)
 
-    def _write_chunk(self, job: _Packed | tuple) -> None:
-        """Write a chunk (packed here, or already by the caller) where the file is."""
+    def _write_chunk(self, job: _Packed | tuple, flush: bool = False) -> None:
+        """Write a chunk (packed here, or already by the caller) where the file is; then
+        flush the file if ``flush``."""
         assert self._f is not None
         p = job if isinstance(job, _Packed) else self._pack_chunk(*job)
         chunk_start = self._f.tell()
@@ -1026,9 +1028,8 @@ class McapLogWriter:
             idx_offsets[cid] = pos
             pos += len(rec)
         self._torn = True  # until the chunk is written *and* indexed
-        self._f.write(p.head)
-        self._f.write(p.comp)
-        self._f.write(b"".join(rec for _cid, rec in p.indexes))
+        # one write: each call to the file lets go of the GIL and waits to get it back
+        self._f.write(b"".join([p.head, p.comp, *(rec for _cid, rec in p.indexes)]))
         if pos - self._kicked >= self.KICK_BYTES:
             self._kick_writeback(pos)
         self._chunk_indexes.append(
@@ -1045,6 +1046,8 @@ class McapLogWriter:
             )
         )
         self._torn = False
+        if flush:
+            self._flush_file()
 
     #: bytes written between two write-back hints (:meth:`_kick_writeback`)
     KICK_BYTES = 16 << 20
