@@ -898,8 +898,9 @@ class McapLogWriter:
     #: chunks that may wait for the background thread before a write blocks
     MAX_PENDING_CHUNKS = 4
     #: chunks waiting for the background thread from which on the caller compresses
-    #: the next one itself (see Threads)
-    BEHIND = 2
+    #: the next one itself (see Threads): one below :attr:`MAX_PENDING_CHUNKS`, so that
+    #: a caller whose own work limits the speed seldom takes a chunk
+    BEHIND = 3
 
     def _backlog(self) -> int:
         """Chunks handed to the background thread and not written yet."""
