@@ -35,12 +35,18 @@ Durability and atomic output:
   without summary. :meth:`abort` also leaves ``temp_path`` (``keep=False``
   deletes it).
 
-Threads. With ``background=True`` (the default) a closed chunk is compressed, checked
-(CRC) and written on one background thread, in order with every other record: zstd,
-lz4 and zlib release the GIL, so on a second core the compression runs beside the
-caller's next batch. At most :attr:`McapLogWriter.MAX_PENDING_CHUNKS` chunks wait, so
-memory stays bounded; an error on that thread is raised by the next write or by
-:meth:`close`; :meth:`flush` returns once everything is on its way to the disk.
+Threads. With ``background=True`` (the default) a closed chunk is checked (CRC),
+compressed and written on a background thread, in order with every other record:
+zstd, lz4 and zlib release the GIL, so on a second core the compression runs beside
+the caller's next batch. When that thread is behind (:attr:`McapLogWriter.BEHIND`
+chunks wait), the caller compresses the next chunk itself rather than wait, and hands
+it over to be written in order: so both cores compress when compression is what limits
+the speed, and the caller's core is not shared with a second compression thread when
+it is not. A chunk's bytes do not depend on the thread that compressed it (each has
+its own codec context with the same settings). At most
+:attr:`McapLogWriter.MAX_PENDING_CHUNKS` chunks wait, so memory stays bounded; an
+error on that thread is raised by the next write or by :meth:`close`; :meth:`flush`
+returns once everything is on its way to the disk.
 """
 
 from __future__ import annotations
@@ -49,14 +55,16 @@ import collections
 import contextlib
 import os
 import struct
+import threading
 import time
 import zlib
 from collections.abc import Callable, Mapping, Sequence
 from concurrent import futures
 from concurrent.futures import Future, ThreadPoolExecutor
+from functools import lru_cache
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
 from mcap.data_stream import RecordBuilder
@@ -108,11 +116,54 @@ def _record_dtype(size: int) -> np.dtype:
     )
 
 
+@lru_cache(maxsize=256)
+def _head_dtype(col: int, width: int) -> np.dtype:
+    """The sequence and times of the message record at byte ``col`` of ``width``-byte
+    rows (the fields :meth:`McapLogWriter._encode_rows` writes per message)."""
+    return np.dtype(
+        {
+            "names": ["seq", "log", "pub"],
+            "formats": ["<u4", "<u8", "<u8"],
+            "offsets": [col + 11, col + 15, col + 23],
+            "itemsize": width,
+        }
+    )
+
+
+@lru_cache(maxsize=256)
+def _shifted(dtype: np.dtype, base: int, width: int) -> np.dtype:
+    """``dtype``'s fields moved ``base`` bytes on, in ``width``-byte rows."""
+    assert dtype.names is not None and dtype.fields is not None
+    return np.dtype(
+        {
+            "names": list(dtype.names),
+            "formats": [dtype.fields[k][0] for k in dtype.names],
+            "offsets": [dtype.fields[k][1] + base for k in dtype.names],
+            "itemsize": width,
+        }
+    )
+
+
+class _Packed(NamedTuple):
+    """A chunk ready to be written (:meth:`McapLogWriter._pack_chunk`)."""
+
+    head: bytes  # the chunk record up to its compressed records
+    comp: bytes  # the compressed records
+    indexes: list[tuple[int, bytes]]  # (channel id, message index record)
+    size: int  # uncompressed
+    t_min: int
+    t_max: int
+
+
 def _sorted_times(t: np.ndarray) -> bool:
     return bool(len(t) < 2 or (t[1:] >= t[:-1]).all())
 
 
-def _compressor(compression: str | CompressionType, level: int | None):
+def _compressor(
+    compression: str | CompressionType, level: int | None
+) -> tuple[str, Callable[[], Callable[[Any], bytes]] | None]:
+    """The codec's name and a factory of compress functions (one per thread: a zstd
+    context must not be used by two threads at once); None for no compression."""
     if isinstance(compression, CompressionType):
         compression = {
             CompressionType.NONE: "",
@@ -125,12 +176,13 @@ def _compressor(compression: str | CompressionType, level: int | None):
     if compression == "zstd":
         import zstandard
 
-        return "zstd", zstandard.ZstdCompressor(level=1 if level is None else level).compress
+        zlevel = 1 if level is None else level
+        return "zstd", lambda: zstandard.ZstdCompressor(level=zlevel).compress
     if compression == "lz4":
         import lz4.frame
 
         lvl = 0 if level is None else level
-        return "lz4", lambda data: lz4.frame.compress(data, compression_level=lvl)
+        return "lz4", lambda: lambda data: lz4.frame.compress(data, compression_level=lvl)
     raise ValueError(f"unknown MCAP chunk compression {compression!r} (zstd, lz4 or none)")
 
 
@@ -158,7 +210,7 @@ class McapLogWriter:
         flush_interval_s: close the current chunk and flush the file at the first write
             after this many seconds (``None``: only when a chunk is full).
         fsync: ``os.fsync`` after each flush (survives power loss, costs latency).
-        background: compress and write chunks on a background thread (see Threads).
+        background: compress and write chunks on background threads (see Threads).
         overwrite: replace an existing ``path`` (a stale temporary file is never
             touched).
         library: the header's library string.
@@ -183,15 +235,16 @@ class McapLogWriter:
         if chunk_size <= 0:
             raise ValueError("chunk_size must be positive")
         self.chunk_size = int(chunk_size)
-        self.compression, self._compress = _compressor(compression, compression_level)
+        self.compression, self._make_compress = _compressor(compression, compression_level)
+        self._local = threading.local()  # each thread's compress function
         self.flush_interval_s = flush_interval_s
         self.fsync = fsync
         self.overwrite = overwrite
         self.library = library
         self.profile = profile
         self.background = background
-        self._pool: ThreadPoolExecutor | None = None
-        self._jobs: collections.deque[Future] = collections.deque()
+        self._pool: ThreadPoolExecutor | None = None  # the ordered writes
+        self._jobs: collections.deque[tuple[Future, bool]] = collections.deque()
 
         self._f: BinaryIO | None = None
         self._closed = False
@@ -217,6 +270,7 @@ class McapLogWriter:
         self._chunk_t_min = 0
         self._chunk_t_max = 0
         self._last_flush = time.monotonic()
+        self._kicked = 0  # the file is written back up to here (:meth:`_kick_writeback`)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -244,7 +298,7 @@ class McapLogWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         # Let the background thread finish what it was given: only then does _torn say
         # whether a write was interrupted (an interrupt of this thread cannot tear those).
-        futures.wait(self._jobs)
+        futures.wait([job for job, _chunk in self._jobs])
         if exc_type is None or not self._torn:
             self.close()
         else:
@@ -467,17 +521,12 @@ class McapLogWriter:
                     stop = self._add_variable(cid, seq0, start, log, pub, payloads)
                 start = stop
                 if self._pending >= self.chunk_size:
-                    self._finish_chunk()
                     self._flush_stream()
             self._channel_seq[cid] = (seq0 + n) & 0xFFFFFFFF
         except BaseException:
             self._restore(snapshot)
             raise
-        if (
-            self.flush_interval_s is not None
-            and time.monotonic() - self._last_flush >= self.flush_interval_s
-        ):
-            self.flush()
+        self._timed_flush()
 
     def write_multi(self, parts: Sequence[tuple[str, Any, Any, Any]]) -> None:
         """Write the messages of several topics, merged into log-time order.
@@ -506,7 +555,8 @@ class McapLogWriter:
         try:
             mats = [rc.as_payload_matrix(p[3]) for p in prepared]
             if self._same_rows(prepared, mats):
-                self._add_rows(prepared, mats)
+                mat, col = self._row_records(prepared, mats)
+                self._add_rows([(p[0], p[1]) for p in prepared], mat, col)
             else:
                 recs = []
                 for cid, log, pub, payloads in prepared:
@@ -517,11 +567,7 @@ class McapLogWriter:
         except BaseException:
             self._restore(snapshot)
             raise
-        if (
-            self.flush_interval_s is not None
-            and time.monotonic() - self._last_flush >= self.flush_interval_s
-        ):
-            self.flush()
+        self._timed_flush()
 
     def write_fields_multi(
         self,
@@ -540,15 +586,67 @@ class McapLogWriter:
         more parts already serialized, as :meth:`write_multi` takes them (``/tf``)."""
         t = np.asarray(t_ns, dtype=np.int64)
         log = t if log_time_ns is None else log_time_ns
-        parts = []
+        jobs = []
         for topic, fields in items:
             if topic not in self._topic_channel:
                 self.add_channel(topic)
-            msgtype = self._msgtype(topic)
             kw = {"frame_id": frame_id, **(extras or {}).get(topic, {})}
-            rows = rc.encode(topic, t_ns, fields, units, msgtype=msgtype, **kw)
+            jobs.append((topic, fields, kw))
+        if not encoded and jobs and self._encode_rows(jobs, t, log, units):
+            return
+        parts = []
+        for topic, fields, kw in jobs:
+            rows = rc.encode(topic, t_ns, fields, units, msgtype=self._msgtype(topic), **kw)
             parts.append((topic, log, t, rows))
         self.write_multi([*parts, *encoded])
+
+    def _encode_rows(self, jobs: list, t: np.ndarray, log_time_ns: Any, units: Any) -> bool:
+        """:meth:`write_fields_multi`'s usual case, topics of the same time-ordered rows:
+        each topic's messages are encoded straight into their columns of the rows
+        :meth:`_add_rows` cuts into chunks (no per-topic batch, no copy of it).
+        Returns False (nothing done) when the rows are not in log-time order."""
+        log, pub = self._times(log_time_ns, t)
+        n = log.shape[0]
+        if n == 0 or t.shape != (n,) or not _sorted_times(log):
+            return False
+        cids = [self._topic_channel[topic] for topic, _f, _kw in jobs]
+        lays = []
+        for topic, _f, kw in jobs:
+            spec = rc.spec_for(topic, self._msgtype(topic))
+            lays.append(rc.layout(spec.msgtype, 2, kw.get("frame_id", rc.DEFAULT_FRAME_ID)))
+        widths = [_MSG_HEADER + lay.size for lay in lays]
+        cols = np.cumsum([0, *widths[:-1]]).tolist()
+        row = bytearray()
+        for cid, lay in zip(cids, lays, strict=True):
+            row += struct.pack("<BQH", Opcode.MESSAGE, _MSG_HEADER - 9 + lay.size, cid)
+            row += bytes(_MSG_HEADER - 11) + rc.template(lay)
+        width = len(row)
+        snapshot = self._snapshot()
+        try:
+            mat = np.empty((n, width), np.uint8)
+            mat[:] = np.frombuffer(row, np.uint8)
+            for (topic, fields, kw), cid, lay, c in zip(jobs, cids, lays, cols, strict=True):
+                head = mat.view(_head_dtype(c, width))[:, 0]
+                head["seq"] = (np.arange(n, dtype=np.int64) + self._channel_seq[cid]) & 0xFFFFFFFF
+                head["log"] = log
+                head["pub"] = pub
+                out = mat.view(_shifted(lay.dtype, c + _MSG_HEADER, width))[:, 0]
+                rc.encode(topic, t, fields, units, msgtype=self._msgtype(topic), out=out, **kw)
+            self._add_rows([(cid, log) for cid in cids], mat, cols)
+            for cid in cids:
+                self._channel_seq[cid] = (self._channel_seq[cid] + n) & 0xFFFFFFFF
+        except BaseException:
+            self._restore(snapshot)
+            raise
+        self._timed_flush()
+        return True
+
+    def _timed_flush(self) -> None:
+        if (
+            self.flush_interval_s is not None
+            and time.monotonic() - self._last_flush >= self.flush_interval_s
+        ):
+            self.flush()
 
     def _times(self, log_time_ns: Any, publish_time_ns: Any) -> tuple[np.ndarray, np.ndarray]:
         log = np.asarray(log_time_ns, dtype=np.int64).reshape(-1)
@@ -626,10 +724,10 @@ class McapLogWriter:
             mat[:, c + _MSG_HEADER : c + w] = m
         return mat, cols
 
-    def _add_rows(self, prepared: list, mats: list) -> None:
+    def _add_rows(self, channels: list[tuple[int, np.ndarray]], mat: np.ndarray, col: list) -> None:
         """The fast case of :meth:`_add_interleaved`: the records side by side, one row
-        per time (what a stable sort by log time gives), cut into chunks by rows."""
-        mat, col = self._row_records(prepared, mats)
+        per time (what a stable sort by log time gives), cut into chunks by rows.
+        ``channels``: (channel id, log times) of each column ``col`` of ``mat``."""
         width = mat.shape[1]
         n = mat.shape[0]
         start = 0
@@ -639,13 +737,12 @@ class McapLogWriter:
             rows = np.arange(stop - start, dtype=np.uint64) * np.uint64(width)
             entries = [
                 (cid, p_log[start:stop], rows + np.uint64(c))
-                for (cid, p_log, _pub, _p), c in zip(prepared, col, strict=True)
+                for (cid, p_log), c in zip(channels, col, strict=True)
             ]
             # a view, not a copy: ``mat`` is this call's own and never written again
             self._add_records(memoryview(mat[start:stop]).cast("B"), entries)
             start = stop
             if self._pending >= self.chunk_size:
-                self._finish_chunk()
                 self._flush_stream()
 
     def _add_interleaved(self, prepared: list, recs: list) -> None:
@@ -689,7 +786,6 @@ class McapLogWriter:
             self._add_records(buf.tobytes(), entries)
             pos = stop
             if self._pending >= self.chunk_size:
-                self._finish_chunk()
                 self._flush_stream()
 
     def _snapshot(self) -> tuple:
@@ -781,12 +877,14 @@ class McapLogWriter:
         """Close the current chunk and flush the file (a crash now loses nothing)."""
         if self._f is None:
             return
-        self._finish_chunk()
         self._flush_stream()
         self._drain()
 
     def _flush_stream(self) -> None:
-        self._submit(self._flush_file)
+        """Close the pending chunk and flush the file after it: in the chunk's own job
+        (one job, one handover of the GIL per chunk), else in a job of its own."""
+        if not self._finish_chunk(flush=True):
+            self._submit(self._flush_file)
         self._last_flush = time.monotonic()
 
     def _flush_file(self) -> None:
@@ -799,17 +897,26 @@ class McapLogWriter:
 
     #: chunks that may wait for the background thread before a write blocks
     MAX_PENDING_CHUNKS = 4
+    #: chunks waiting for the background thread from which on the caller compresses
+    #: the next one itself (see Threads): one below :attr:`MAX_PENDING_CHUNKS`, so that
+    #: a caller whose own work limits the speed seldom takes a chunk
+    BEHIND = 3
 
-    def _submit(self, job: Callable[..., None], *args: Any) -> None:
-        """Run ``job`` now, or queue it behind the earlier ones on the background thread."""
+    def _backlog(self) -> int:
+        """Chunks handed to the background thread and not written yet."""
+        return sum(chunk and not job.done() for job, chunk in self._jobs)
+
+    def _submit(self, job: Callable[..., None], *args: Any, chunk: bool = False) -> None:
+        """Run ``job`` now, or queue it behind the earlier ones on the background thread
+        (``chunk``: it holds a chunk, counted against :attr:`MAX_PENDING_CHUNKS`)."""
         if self._pool is None:
             job(*args)
             return
-        while self._jobs and self._jobs[0].done():
-            self._jobs.popleft().result()  # raises the thread's error here
-        self._jobs.append(self._pool.submit(self._run_job, job, args))
-        while len(self._jobs) > self.MAX_PENDING_CHUNKS:
-            self._jobs.popleft().result()
+        while self._jobs and self._jobs[0][0].done():
+            self._jobs.popleft()[0].result()  # raises the thread's error here
+        self._jobs.append((self._pool.submit(self._run_job, job, args), chunk))
+        while sum(c for _j, c in self._jobs) > self.MAX_PENDING_CHUNKS:
+            self._jobs.popleft()[0].result()
 
     def _run_job(self, job: Callable[..., None], args: tuple) -> None:
         if not self._torn:  # nothing is written after a failed write
@@ -820,7 +927,7 @@ class McapLogWriter:
         error: BaseException | None = None
         while self._jobs:
             try:
-                self._jobs.popleft().result()
+                self._jobs.popleft()[0].result()
             except BaseException as exc:
                 error = error or exc
         if error is not None:
@@ -847,31 +954,44 @@ class McapLogWriter:
         self._finish_chunk()
         self._emit(rec)
 
-    def _finish_chunk(self) -> None:
+    def _finish_chunk(self, flush: bool = False) -> bool:
         """Close the pending chunk: account for it here, compress and write it in order
-        (on the background thread when there is one)."""
+        (on the background thread when there is one), then flush the file if ``flush``.
+        Returns False if there was no chunk to close."""
         if self._pending_msgs == 0:
-            return
+            return False
         assert self._f is not None
+        lo, hi = self._chunk_t_min, self._chunk_t_max
+        job: _Packed | tuple = (self._blocks, self._index, lo, hi)
+        if self._pool is not None and self._backlog() >= self.BEHIND:
+            # the thread is behind: compress here rather than wait (before the chunk
+            # is accounted for, so that an error leaves it pending)
+            job = self._pack_chunk(*job)
         for cid, pieces in self._index.items():
             self._counts[cid] += sum(len(p[0]) for p in pieces)
         self._message_count += self._pending_msgs
-        lo, hi = self._chunk_t_min, self._chunk_t_max
         self._t_min = lo if self._t_min is None else min(self._t_min, lo)
         self._t_max = hi if self._t_max is None else max(self._t_max, hi)
         self._chunks_closed += 1
-        job = (self._blocks, self._index, lo, hi)
         self._blocks = []
         self._pending = 0
         self._pending_msgs = 0
         self._index = {}
-        self._submit(self._write_chunk, *job)
+        self._submit(self._write_chunk, job, flush, chunk=True)
+        return True
 
-    def _write_chunk(self, blocks: list[bytes], index: dict, t_min: int, t_max: int) -> None:
-        assert self._f is not None
-        data = b"".join(blocks)
+    def _pack_chunk(self, blocks: list, index: dict, t_min: int, t_max: int) -> _Packed:
+        """A chunk record and its message indexes, but for the file offsets: CRC and
+        compression (both release the GIL), on any thread."""
+        data = blocks[0] if len(blocks) == 1 else b"".join(blocks)
         crc = zlib.crc32(data)
-        comp = self._compress(data) if self._compress else data
+        if self._make_compress is None:
+            comp = data
+        else:
+            compress = getattr(self._local, "compress", None)
+            if compress is None:
+                compress = self._local.compress = self._make_compress()
+            comp = compress(data)
         cname = self.compression.encode()
         head = struct.pack(
             "<BQQQQI",
@@ -883,11 +1003,7 @@ class McapLogWriter:
             crc,
         ) + struct.pack(f"<I{len(cname)}sQ", len(cname), cname, len(comp))
         # message indexes, one per channel, sorted by log time
-        idx_parts: list[bytes] = []
-        idx_offsets: dict[int, int] = {}
-        chunk_start = self._f.tell()
-        chunk_len = len(head) + len(comp)
-        pos = chunk_start + chunk_len
+        indexes: list[tuple[int, bytes]] = []
         for cid, pieces in index.items():
             t = np.concatenate([p[0] for p in pieces]).astype(np.uint64)
             o = np.concatenate([p[1] for p in pieces]).astype(np.uint64)
@@ -897,26 +1013,57 @@ class McapLogWriter:
             pairs[:, 1] = o[order]
             body = pairs.tobytes()
             rec = struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 2 + 4 + len(body), cid, len(body))
+            indexes.append((cid, rec + body))
+        return _Packed(head, comp, indexes, len(data), t_min, t_max)
+
+    def _write_chunk(self, job: _Packed | tuple, flush: bool = False) -> None:
+        """Write a chunk (packed here, or already by the caller) where the file is; then
+        flush the file if ``flush``."""
+        assert self._f is not None
+        p = job if isinstance(job, _Packed) else self._pack_chunk(*job)
+        chunk_start = self._f.tell()
+        chunk_len = len(p.head) + len(p.comp)
+        pos = chunk_start + chunk_len
+        idx_offsets: dict[int, int] = {}
+        for cid, rec in p.indexes:
             idx_offsets[cid] = pos
-            idx_parts.append(rec)
-            idx_parts.append(body)
-            pos += len(rec) + len(body)
+            pos += len(rec)
         self._torn = True  # until the chunk is written *and* indexed
-        self._f.write(b"".join([head, comp, *idx_parts]))
+        # one write: each call to the file lets go of the GIL and waits to get it back
+        self._f.write(b"".join([p.head, p.comp, *(rec for _cid, rec in p.indexes)]))
+        if pos - self._kicked >= self.KICK_BYTES:
+            self._kick_writeback(pos)
         self._chunk_indexes.append(
             ChunkIndex(
-                message_start_time=t_min,
-                message_end_time=t_max,
+                message_start_time=p.t_min,
+                message_end_time=p.t_max,
                 chunk_start_offset=chunk_start,
                 chunk_length=chunk_len,
                 message_index_offsets=idx_offsets,
                 message_index_length=pos - chunk_start - chunk_len,
                 compression=self.compression,
-                compressed_size=len(comp),
-                uncompressed_size=len(data),
+                compressed_size=len(p.comp),
+                uncompressed_size=p.size,
             )
         )
         self._torn = False
+        if flush:
+            self._flush_file()
+
+    #: bytes written between two write-back hints (:meth:`_kick_writeback`)
+    KICK_BYTES = 16 << 20
+
+    def _kick_writeback(self, end: int) -> None:
+        """Ask the kernel to start writing back the file up to ``end`` (``posix_fadvise``
+        does not wait), so that the fsync of the rename at :meth:`close` does not find
+        the whole file still in memory (as the CSV writer does)."""
+        advise = getattr(os, "posix_fadvise", None)
+        assert self._f is not None
+        if advise is not None:
+            with contextlib.suppress(OSError):
+                self._f.flush()
+                advise(self._f.fileno(), self._kicked, end - self._kicked, os.POSIX_FADV_DONTNEED)
+        self._kicked = end
 
     def _write_summary(self) -> None:
         assert self._f is not None

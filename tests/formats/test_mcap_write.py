@@ -347,15 +347,81 @@ def test_validation_errors(tmp_path):
             w.add_channel("/imu/temperature", "sensor_msgs/msg/Imu")
 
 
-def test_background_thread_writes_the_same_bytes(tmp_path, streams):
-    """Chunks compressed on the background thread land in order: the file is the same
-    byte for byte as one written on the caller's thread."""
-    a = write_all(tmp_path / "bg.mcap", streams, chunk_size=16 * 1024, flush_interval_s=None)
-    b = write_all(
-        tmp_path / "fg.mcap", streams, chunk_size=16 * 1024, flush_interval_s=None,
-        background=False,
-    )  # fmt: skip
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+@pytest.mark.parametrize("behind", [0, 2, 1000])
+def test_background_thread_writes_the_same_bytes(
+    tmp_path, streams, monkeypatch, compression, behind
+):
+    """Chunks compressed on the background thread, or by the caller when that thread is
+    behind (``BEHIND`` 0: always), land in order: the file is the same byte for byte as
+    one written on the caller's thread alone."""
+    import threading
+
+    where = []
+    real = McapLogWriter._pack_chunk
+
+    def spy(self, *a):
+        where.append(threading.current_thread() is threading.main_thread())
+        return real(self, *a)
+
+    monkeypatch.setattr(McapLogWriter, "_pack_chunk", spy)
+    monkeypatch.setattr(McapLogWriter, "BEHIND", behind)
+    kw = {"chunk_size": 16 * 1024, "flush_interval_s": None, "compression": compression}
+    a = write_all(tmp_path / "bg.mcap", streams, **kw)
+    if behind == 0:
+        assert all(where)
+    elif behind == 1000:
+        assert not any(where)
+    b = write_all(tmp_path / "fg.mcap", streams, background=False, **kw)
     assert a.read_bytes() == b.read_bytes()
+    with open(a, "rb") as f:
+        assert len(make_reader(f).get_summary().chunk_indexes) > 10
+
+
+def test_a_failed_compression_by_the_caller_leaves_the_chunk_pending(tmp_path, streams):
+    """The caller compresses a chunk (the thread is behind) and fails: the error reaches
+    the caller, the batch is not written and nothing of it is counted; what comes after
+    is written and counted as usual."""
+    t, phys, units, _ = streams
+    path = tmp_path / "x.mcap"
+    w = McapLogWriter(path, chunk_size=4096)
+    w.BEHIND = 0  # the caller compresses every chunk
+    make = w._make_compress
+
+    def broken(data):
+        raise OSError("no memory for the codec")
+
+    w._make_compress = lambda: broken
+    part = {k: v[:100] for k, v in phys.items()}
+    with pytest.raises(OSError, match="no memory"):
+        w.write_fields("/imu/data", t[:100], part, units)
+    assert w.message_count == 0 and not w._chunk_indexes
+    w._make_compress = make
+    w._local = type(w._local)()  # a fresh codec for the caller's thread
+    w.write_fields("/imu/data", t[100:200], {k: v[100:200] for k, v in phys.items()}, units)
+    w.close()
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.message_count == 100
+        assert [m.log_time for _s, _c, m in reader.iter_messages()] == t[100:200].tolist()
+
+
+def test_the_writer_starts_the_write_back_as_it_goes(tmp_path, streams, monkeypatch):
+    import os
+
+    if not hasattr(os, "posix_fadvise"):
+        pytest.skip(
+            "os.posix_fadvise exists only on Linux and some Unixes; elsewhere the writer has no write-back hint to give"
+        )
+    calls = []
+    real = os.posix_fadvise
+    monkeypatch.setattr(os, "posix_fadvise", lambda *a: (calls.append(a[1:3]), real(*a))[1])
+    monkeypatch.setattr(McapLogWriter, "KICK_BYTES", 20_000)
+    path = write_all(tmp_path / "k.mcap", streams, chunk_size=16 * 1024, flush_interval_s=None)
+    ends = [a + n for a, n in calls]
+    assert len(calls) > 3 and calls[0][0] == 0
+    assert [a for a, _n in calls[1:]] == ends[:-1]  # one range after the other
+    assert all(n >= 20_000 for _a, n in calls) and ends[-1] <= path.stat().st_size
 
 
 def test_an_error_on_the_background_thread_reaches_the_caller(tmp_path, streams):
@@ -365,7 +431,7 @@ def test_an_error_on_the_background_thread_reaches_the_caller(tmp_path, streams)
     def broken(data):
         raise OSError("disk full")
 
-    w._compress = broken
+    w._make_compress = lambda: broken  # every compression thread's codec
     with pytest.raises(OSError, match="disk full"):
         for i in range(0, N, 100):
             w.write_fields(
