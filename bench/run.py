@@ -871,6 +871,18 @@ def issue17_goals(results: dict, sizes: list[int], base: float | None,
         goals.append(("in-process <= 1.5x the I/O floor", inproc["seconds"] <= 1.5 * fl["seconds"]))
     for key in [k for k in results if k.startswith("same_bytes_")]:
         goals.append((f"CSV output at {key[11:]} unchanged", bool(results[key])))
+    mcap, plain = results.get(f"mcap_{n}"), results.get("mcap_plain")
+    if mcap:
+        goals.append((f"MCAP -> MCAP at {n:,}, in-process >= 1M samples/s", rate(mcap) >= 1e6))
+        if plain:
+            goals.append(("MCAP -> MCAP >= 10x rosbags + mcap", rate(mcap) >= 10 * rate(plain)))
+    fcsv = results.get("float_csv") or {}
+    me, pa = fcsv.get("imupipe"), fcsv.get("pyarrow")
+    if me and pa:
+        goals.append(("float CSV read >= pyarrow one thread, after start-up",
+                      pa["read_s"] >= me["read_s"]))  # fmt: skip
+        goals.append(("float CSV read >= pyarrow one thread, whole process",
+                      pa["seconds"] >= me["seconds"]))  # fmt: skip
     return goals
 
 
