@@ -4,11 +4,12 @@
 Why a hand-written kernel: numpy's C reader (``loadtxt``), which read every float CSV
 before, took 10.9 s of CPU for 1M rows × 21 columns (pyarrow 3.4 s). On a BROAD-like
 file (1M rows, ``t_ns`` and 10 float columns of 17-digit ``repr`` text) the csv source
-now reads in 0.82 s of CPU after the start-up, against 1.03 s for pyarrow's streaming
-reader on one thread and 4.59 s with ``loadtxt`` (``python bench/float_csv.py``, same
-run, loaded 2-core machine; bench/README.md has the whole-process figures); the kernel
-itself is about 0.35 s of it, ~30 ns per cell. No new dependency, the reader's blocks and
-memory bound are kept, and each value is exactly ``float()``'s.
+now reads in 0.63 s of CPU after the start-up (0.37 s wall, on the source's two parser
+threads), against 1.07 s for pyarrow's streaming reader on one thread and 4.95 s with
+``loadtxt`` (``python bench/run.py``'s float rows, same run, idle 2-core machine;
+bench/README.md has the whole-process figures); the kernel itself is ~30 ns per cell.
+No new dependency, the reader's blocks and memory bound are kept, and each value is
+exactly ``float()``'s.
 
 The digits become a double by the Eisel-Lemire algorithm (D. Lemire, "Number parsing at
 a gigabyte per second", Software: Practice and Experience 51(8), 2021; the 128-bit

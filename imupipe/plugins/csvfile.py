@@ -173,7 +173,7 @@ class CsvSource(Source):
                 yield from self._batches_by_line(layout, parser, batch_size)
                 return
             blocks = iter_blocks(fh, 2, name=str(self.path))
-            if compiled:  # a long file: read and parse the next blocks on a second core
+            if compiled:  # a long file: read and parse the next blocks on other cores
 
                 def parse(b):
                     return b if b[3] else (b, list(parser.parse_block(*b[:3], compiled=True)))
@@ -181,7 +181,7 @@ class CsvSource(Source):
                 blocks = read_ahead(blocks, work=parse, workers=parse_workers())
                 stack.callback(blocks.close)  # the thread stops before the file closes
             for block in blocks:
-                if len(block) == 2:  # parsed by the read-ahead thread
+                if len(block) == 2:  # parsed by the read-ahead threads
                     parts = block[1]
                 else:
                     data, first, lines, unterminated = block
