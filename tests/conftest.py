@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import signal
 import subprocess
@@ -69,7 +70,14 @@ def run_cli_in_process(
 
     del timeout  # in-process: the test's own time limit applies
     old = Path.cwd()
+    root = logging.getLogger()
     with contextlib.ExitStack() as stack:
+        # The command points the root logger at the runner's stream, closed afterwards;
+        # left so (``--debug`` sets DEBUG), every later debug line of any library (numba
+        # logs thousands while it compiles) would fail there and print a stack, turning a
+        # second's compilation into minutes.
+        stack.callback(setattr, root, "handlers", list(root.handlers))
+        stack.callback(root.setLevel, root.level)
         if cwd is not None:
             os.chdir(cwd)
             stack.callback(os.chdir, old)
