@@ -30,9 +30,12 @@ def err(message: str) -> None:
 
 
 def setup_logging(debug: bool) -> None:
+    """imupipe's own records on stderr (``--debug``: its debug lines too); other
+    libraries' only from warnings up, even with ``--debug``: numba alone logs thousands
+    of debug lines while it compiles a kernel, which also slows the compilation."""
     State.debug = debug
     logging.basicConfig(
-        level=logging.DEBUG if debug else logging.WARNING,
+        level=logging.WARNING,
         format="imupipe: %(levelname)s: %(message)s"
         if not debug
         else "imupipe: %(levelname)s %(name)s: %(message)s",

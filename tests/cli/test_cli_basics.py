@@ -130,3 +130,23 @@ def test_ctrl_c_exits_130_after_flushing_sinks(tmp_path, sig):
     assert len(lines) > 10
     assert all(line.endswith(",0.0,0.0,1.0") for line in lines[1:])
     assert not list(tmp_path.glob(".*.part"))
+
+
+def test_debug_shows_imupipe_debug_lines_but_not_other_libraries():
+    """``--debug`` turns on imupipe's debug records, not numba's (thousands of lines while
+    it compiles)."""
+    import logging
+
+    from imupipe.cli.common import setup_logging
+
+    root, own = logging.getLogger(), logging.getLogger("imupipe")
+    handlers, level, own_level = list(root.handlers), root.level, own.level
+    try:
+        setup_logging(True)
+        assert logging.getLogger("imupipe.node.imu").isEnabledFor(logging.DEBUG)
+        assert not logging.getLogger("numba.core.ssa").isEnabledFor(logging.DEBUG)
+        assert logging.getLogger("numba.core.ssa").isEnabledFor(logging.WARNING)
+    finally:
+        root.handlers[:] = handlers
+        root.setLevel(level)
+        own.setLevel(own_level)
