@@ -134,6 +134,23 @@ def fsync_dir(folder: Path) -> None:
             os.close(fd)
 
 
+#: Bytes a writer writes between two :func:`start_writeback` hints.
+WRITEBACK_BYTES = 16 << 20
+
+
+def start_writeback(handle, start: int, end: int) -> int:
+    """Ask the kernel to start writing bytes ``start:end`` of the open file ``handle``
+    back to disk (``posix_fadvise``, which does not wait), so that the fsync before the
+    atomic rename does not find the whole output still in memory; returns ``end``. A
+    platform without ``posix_fadvise`` (not Linux) just returns."""
+    advise = getattr(os, "posix_fadvise", None)
+    if advise is not None:
+        with contextlib.suppress(OSError):
+            handle.flush()
+            advise(handle.fileno(), start, end - start, os.POSIX_FADV_DONTNEED)
+    return end
+
+
 def commit(tmp: Path, path: Path) -> Path:
     """Put the finished ``tmp`` under its final name ``path`` (atomic), durably."""
     _public_mode(tmp)

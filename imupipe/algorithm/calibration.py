@@ -21,6 +21,8 @@ not see) and ``(gain·raw/ref − offset)·sign·1.16/1.08`` (mag), up to float6
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 __all__ = [
@@ -43,8 +45,17 @@ def _fits(r: np.ndarray, other) -> bool:
     return not shape or r.shape[-len(shape) :] == shape
 
 
-_ROWS: dict[tuple[bytes, tuple[int, ...]], np.ndarray] = {}
-_ROWS_MAX_BYTES = 4 << 20  # the kept repeated rows (a few per stage and batch length)
+#: rows longer than this are not repeated (each kept copy is at most this big)
+_ROW_COPY_MAX_BYTES = 512 << 10
+
+
+@functools.lru_cache(maxsize=8)  # a few stages × batch lengths; at most 4 MiB in all
+def _repeated_row(row: bytes, shape: tuple[int, int]) -> np.ndarray:
+    """The float64 row with these bytes repeated to ``shape``, read-only (shared by
+    every batch of that length)."""
+    rows = np.ascontiguousarray(np.broadcast_to(np.frombuffer(row, np.float64), shape))
+    rows.flags.writeable = False
+    return rows
 
 
 def _per_row(const, x) -> np.ndarray:
@@ -60,20 +71,12 @@ def _per_row(const, x) -> np.ndarray:
     shape = np.shape(x)
     if c.ndim != 1 or len(shape) != 2 or shape[1] != len(c) or shape[0] < 2:
         return c
-    key = (c.tobytes(), shape)
-    if key[0] == key[0][:8] * len(c):
+    row = c.tobytes()
+    if row == row[:8] * len(c):
         return c[0]
-    rows = _ROWS.get(key)
-    if rows is None:
-        size = shape[0] * shape[1] * 8
-        if size > _ROWS_MAX_BYTES // 8:
-            return c
-        if size + sum(r.nbytes for r in list(_ROWS.values())) > _ROWS_MAX_BYTES:  # thread-safe
-            _ROWS.clear()
-        rows = np.ascontiguousarray(np.broadcast_to(c, shape))
-        rows.flags.writeable = False
-        _ROWS[key] = rows
-    return rows
+    if shape[0] * shape[1] * 8 > _ROW_COPY_MAX_BYTES:
+        return c
+    return _repeated_row(row, (shape[0], shape[1]))
 
 
 # Each map allocates its result once: numpy casts integer counts to float64 inside the

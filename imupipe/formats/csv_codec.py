@@ -18,6 +18,7 @@ also locates bad rows. Every way gives the same bytes and arrays.
 from __future__ import annotations
 
 import csv
+import functools
 import gzip
 import io
 import re
@@ -557,7 +558,7 @@ class RowBlock:
         """False for uint64 fields (the kernel prints int64)."""
         return all(f.dtype != np.uint64 for f in schema.fields)
 
-    @property
+    @functools.cached_property
     def max_bytes(self) -> int:
         """The most bytes :meth:`render` can write (its buffer's size)."""
         from imupipe.formats import csv_kernels as k

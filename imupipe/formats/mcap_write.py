@@ -1032,7 +1032,8 @@ class McapLogWriter:
         # one write: each call to the file lets go of the GIL and waits to get it back
         self._f.write(b"".join([p.head, p.comp, *(rec for _cid, rec in p.indexes)]))
         if pos - self._kicked >= self.KICK_BYTES:
-            self._kick_writeback(pos)
+            assert self._f is not None
+            self._kicked = outputs.start_writeback(self._f, self._kicked, pos)
         self._chunk_indexes.append(
             ChunkIndex(
                 message_start_time=p.t_min,
@@ -1050,20 +1051,9 @@ class McapLogWriter:
         if flush:
             self._flush_file()
 
-    #: bytes written between two write-back hints (:meth:`_kick_writeback`)
-    KICK_BYTES = 16 << 20
-
-    def _kick_writeback(self, end: int) -> None:
-        """Ask the kernel to start writing back the file up to ``end`` (``posix_fadvise``
-        does not wait), so that the fsync of the rename at :meth:`close` does not find
-        the whole file still in memory (as the CSV writer does)."""
-        advise = getattr(os, "posix_fadvise", None)
-        assert self._f is not None
-        if advise is not None:
-            with contextlib.suppress(OSError):
-                self._f.flush()
-                advise(self._f.fileno(), self._kicked, end - self._kicked, os.POSIX_FADV_DONTNEED)
-        self._kicked = end
+    #: bytes written between two write-back hints (:func:`imupipe.outputs.start_writeback`,
+    #: so that the fsync of the rename at :meth:`close` finds little still in memory)
+    KICK_BYTES = outputs.WRITEBACK_BYTES
 
     def _write_summary(self) -> None:
         assert self._f is not None

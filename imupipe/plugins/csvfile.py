@@ -460,7 +460,7 @@ class AtomicFile:
     but not both: the first :meth:`write` owns the file from then on.
 
     Every :data:`KICK_BYTES` written, the thread asks the kernel to start writing them
-    back (``posix_fadvise``, which does not wait), so that the fsync of :meth:`commit`
+    back (:func:`imupipe.outputs.start_writeback`), so that the fsync of :meth:`commit`
     does not find the whole file still in memory. With ``recycle``, a chunk given as a
     memoryview of a buffer is handed to ``recycle(buffer)`` once its bytes are written
     (see :class:`BufferPool`)."""
@@ -470,7 +470,7 @@ class AtomicFile:
     #: queue was full then waited for a free place, in turns with the thread, a third of
     #: its time in a 1M-row run (py-spy; ``Queue.put``).
     BEHIND_CHUNKS = 2
-    KICK_BYTES = 16 << 20
+    KICK_BYTES = outputs.WRITEBACK_BYTES
 
     def __init__(
         self,
@@ -518,7 +518,7 @@ class AtomicFile:
                         self.recycle(chunk.obj)
                     del chunk
                     if written - kicked >= self.KICK_BYTES:
-                        kicked = self._kick_writeback(kicked, written)
+                        kicked = outputs.start_writeback(self.handle, kicked, written)
                     if self.fsync_interval is not None:
                         now = time.monotonic()
                         if now - self._last_sync >= self.fsync_interval:
@@ -527,15 +527,6 @@ class AtomicFile:
                             os.fsync(self.handle.fileno())
                 except BaseException as exc:  # reported by the next write() or commit()
                     self._error = exc
-
-    def _kick_writeback(self, start: int, end: int) -> int:
-        """Start the write-back of bytes ``start:end`` of the file; returns ``end``."""
-        advise = getattr(os, "posix_fadvise", None)
-        if advise is not None:
-            with contextlib.suppress(OSError):
-                self.handle.flush()
-                advise(self.handle.fileno(), start, end - start, os.POSIX_FADV_DONTNEED)
-        return end
 
     def _stop(self) -> None:
         if self._thread is not None:
