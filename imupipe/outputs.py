@@ -7,7 +7,8 @@ One home for the rules of docs/reliability.md that concern files on disk:
   ``O_CREAT | O_EXCL | O_NOFOLLOW``: it can never be an existing file, and a symlink
   planted at that name is refused rather than followed.
 - The final name is replaced only by :func:`commit`, which a writer calls once its
-  output is complete (fsynced, then renamed, then the folder fsynced).
+  output is complete (fsynced, then renamed, then the folder fsynced); a long output is
+  put on disk as it is written (:class:`WriteBehind`), so that fsync is short.
 - A temporary file left by an earlier run that crashed (perhaps the only copy of a
   recording) is never touched: :func:`warn_leftovers` says it is there, and it stays.
 """
@@ -19,6 +20,7 @@ import logging
 import os
 import secrets
 import stat
+import threading
 from pathlib import Path
 
 log = logging.getLogger("imupipe.outputs")
@@ -134,26 +136,103 @@ def fsync_dir(folder: Path) -> None:
             os.close(fd)
 
 
-#: Bytes a writer writes between two :func:`start_writeback` hints.
-WRITEBACK_BYTES = 16 << 20
+#: Bytes a long output gets between two background syncs (:class:`WriteBehind`).
+SYNC_BYTES = 32 << 20
 
 
-def start_writeback(handle, start: int, end: int) -> int:
-    """Ask the kernel to start writing bytes ``start:end`` of the open file ``handle``
-    back to disk (``posix_fadvise``, which does not wait), so that the fsync before the
-    atomic rename does not find the whole output still in memory; returns ``end``. A
-    platform without ``posix_fadvise`` (not Linux) just returns."""
-    advise = getattr(os, "posix_fadvise", None)
-    if advise is not None:
-        with contextlib.suppress(OSError):
-            handle.flush()
-            advise(handle.fileno(), start, end - start, os.POSIX_FADV_DONTNEED)
-    return end
+class WriteBehind:
+    """Puts a long output on disk while it is still being written, on a thread of its
+    own, so that the fsync of :func:`commit` at the end of the run (which the user waits
+    for) finds at most :data:`SYNC_BYTES` not yet on disk.
+
+    Why: on this project's 2-core machine a 306 MB CSV output took 0.26 s to fsync at
+    the end, whatever write-back hint came before (``posix_fadvise``, even
+    ``sync_file_range`` with waits: ext4's delayed allocation is only committed by an
+    fsync); with an ``fdatasync`` every 32 MB while it is written, 0.01-0.04 s. The
+    syncs wait for the disk, not the CPU, and the writer never waits for them: a sync
+    asked for while one runs is left to the next call.
+
+    The writer calls :meth:`wrote` with the bytes written so far (from the thread that
+    writes, which flushes its buffer first) and :meth:`finish` before it closes the
+    file; an error of a sync (``EIO``) is raised by :meth:`finish`."""
+
+    def __init__(self, handle, every: int | None = None):
+        self.handle = handle
+        self.every = every or SYNC_BYTES
+        self._asked = 0  # a sync was last asked for at this many bytes
+        self._cond = threading.Condition()
+        self._busy = False
+        self._stopping = False
+        self._error: OSError | None = None
+        self._thread: threading.Thread | None = None
+        self.syncs = 0  # done so far (for tests and the bench)
+
+    def wrote(self, position: int) -> None:
+        """The file has ``position`` bytes; start a sync if :attr:`every` more were
+        written since the last one was asked for and none is running."""
+        if position - self._asked < self.every or self._busy:
+            return
+        self.handle.flush()
+        self._asked = position
+        with self._cond:
+            self._busy = True
+            if self._thread is None:
+                self._thread = threading.Thread(
+                    target=self._run, name="sync behind", daemon=True
+                )
+                self._thread.start()
+            self._cond.notify()
+
+    def _run(self) -> None:
+        fd = self.handle.fileno()
+        while True:
+            with self._cond:
+                while not self._busy and not self._stopping:
+                    self._cond.wait()
+                if not self._busy:
+                    return
+            try:
+                os.fdatasync(fd)
+                self.syncs += 1
+            except OSError as exc:
+                self._error = self._error or exc
+            with self._cond:
+                self._busy = False
+                self._cond.notify_all()
+
+    def finish(self) -> None:
+        """Wait for a running sync and stop the thread; raise a sync's error."""
+        if self._thread is not None:
+            with self._cond:
+                self._stopping = True
+                self._cond.notify_all()
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            raise self._error
+
+
+def fsync_contents(tmp: Path) -> None:
+    """fsync a finished temporary file, or every file of a temporary folder (a ROS 2
+    bag), so that the rename of :func:`commit` never puts an empty or partial file under
+    the final name after a power loss."""
+    files = [tmp] if not tmp.is_dir() else sorted(p for p in tmp.rglob("*") if p.is_file())
+    for f in files:
+        fd = os.open(f, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    if tmp.is_dir():
+        fsync_dir(tmp)
 
 
 def commit(tmp: Path, path: Path) -> Path:
-    """Put the finished ``tmp`` under its final name ``path`` (atomic), durably."""
+    """Put the finished ``tmp`` under its final name ``path``, durably: its contents
+    fsynced (:func:`fsync_contents`; short after a :class:`WriteBehind`), the rename
+    (atomic), then the folder fsynced."""
     _public_mode(tmp)
+    fsync_contents(tmp)
     os.replace(tmp, path)
     fsync_dir(path.parent)
     return path
@@ -184,13 +263,11 @@ def kept(tmp: Path, path: Path, logger: logging.Logger | None = None, what: str 
 
 
 def write_bytes(path: Path, data: bytes) -> Path:
-    """Write a small file atomically: temporary file, fsync, rename."""
+    """Write a small file atomically: temporary file, then :func:`commit`."""
     f, tmp = open_temp(path)
     try:
         with f:
             f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
     except BaseException:
         discard(tmp)
         raise
@@ -216,10 +293,13 @@ def is_special(path: Path) -> str | None:
 
 __all__ = [
     "PART",
+    "SYNC_BYTES",
+    "WriteBehind",
     "commit",
     "create_temp",
     "create_temp_dir",
     "discard",
+    "fsync_contents",
     "fsync_dir",
     "is_special",
     "kept",

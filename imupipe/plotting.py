@@ -20,7 +20,6 @@ plot`` (:mod:`imupipe.cli.plot`):
 from __future__ import annotations
 
 import importlib.util
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -283,8 +282,6 @@ def save_figure(fig: Figure, path: Path, *, dpi: int = 100) -> None:
     try:
         with fh:
             fig.savefig(fh, format=fmt, dpi=dpi)
-            fh.flush()
-            os.fsync(fh.fileno())
     except BaseException:
         outputs.discard(tmp)
         raise

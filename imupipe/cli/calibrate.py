@@ -8,7 +8,6 @@ command says what is missing and exits 1.
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -171,14 +170,10 @@ def calibrate(
 
 
 def _write_atomic(path: Path, text: str) -> None:
+    from imupipe import outputs
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    outputs.write_bytes(path, text.encode("utf-8"))
 
 
 def _guided(port, baud, yes, samples, coverage, max_rotation, save, base_preset):

@@ -19,8 +19,10 @@ Durability and atomic output:
 - Data goes to a fresh temporary file ``.<name>.<random>.part`` in the same folder
   (:mod:`imupipe.outputs`: ``O_EXCL``, no symlink followed, a leftover of an earlier
   crash is kept and reported); it is ``temp_path`` below. :meth:`McapLogWriter.close`
-  writes the summary and footer and renames it to ``<path>`` (atomic ``os.replace``),
-  so ``<path>`` only ever holds complete files.
+  writes the summary and footer and renames it to ``<path>`` (:func:`imupipe.outputs.commit`:
+  fsync, atomic ``os.replace``), so ``<path>`` only ever holds complete files; the file
+  is put on disk as it is written (:class:`imupipe.outputs.WriteBehind`), so that fsync
+  is short.
 - A chunk is closed and the file flushed whenever ``chunk_size`` bytes (uncompressed)
   are pending, or at the first write after ``flush_interval_s`` seconds, or on
   :meth:`flush`. Schemas and channels are written to the data section as they are
@@ -270,7 +272,7 @@ class McapLogWriter:
         self._chunk_t_min = 0
         self._chunk_t_max = 0
         self._last_flush = time.monotonic()
-        self._kicked = 0  # the file is written back up to here (:meth:`_kick_writeback`)
+        self._behind: outputs.WriteBehind | None = None  # made by open()
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -284,6 +286,7 @@ class McapLogWriter:
             raise FileExistsError(f"{self.path} exists already")
         outputs.warn_leftovers(self.path)
         self._f, self.temp_path = outputs.open_temp(self.path, buffering=-1)
+        self._behind = outputs.WriteBehind(self._f)
         if self.background:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"mcap {self.path.name}")
         b = RecordBuilder()
@@ -319,15 +322,18 @@ class McapLogWriter:
         except BaseException:
             self.abort()
             raise
-        assert self._f is not None
+        assert self._f is not None and self._behind is not None
         self._f.flush()
-        if self.fsync:
-            os.fsync(self._f.fileno())
+        try:
+            self._behind.finish()
+        except BaseException:
+            self.abort()
+            raise
         self._f.close()
         self._f = None
         self._closed = True
         assert self.temp_path is not None
-        outputs.commit(self.temp_path, self.path)
+        outputs.commit(self.temp_path, self.path)  # fsynced there
         return self.path
 
     def abort(self, *, keep: bool = True) -> None:
@@ -335,6 +341,9 @@ class McapLogWriter:
         with contextlib.suppress(BaseException):  # already failing: the file is what it is
             self._drain()
         self._stop_pool()
+        if self._behind is not None:
+            with contextlib.suppress(OSError):
+                self._behind.finish()
         if self._f is not None:
             try:
                 if not self._torn:
@@ -1031,9 +1040,8 @@ class McapLogWriter:
         self._torn = True  # until the chunk is written *and* indexed
         # one write: each call to the file lets go of the GIL and waits to get it back
         self._f.write(b"".join([p.head, p.comp, *(rec for _cid, rec in p.indexes)]))
-        if pos - self._kicked >= self.KICK_BYTES:
-            assert self._f is not None
-            self._kicked = outputs.start_writeback(self._f, self._kicked, pos)
+        assert self._behind is not None
+        self._behind.wrote(pos)
         self._chunk_indexes.append(
             ChunkIndex(
                 message_start_time=p.t_min,
@@ -1050,10 +1058,6 @@ class McapLogWriter:
         self._torn = False
         if flush:
             self._flush_file()
-
-    #: bytes written between two write-back hints (:func:`imupipe.outputs.start_writeback`,
-    #: so that the fsync of the rename at :meth:`close` finds little still in memory)
-    KICK_BYTES = outputs.WRITEBACK_BYTES
 
     def _write_summary(self) -> None:
         assert self._f is not None

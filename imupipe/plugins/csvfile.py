@@ -459,9 +459,8 @@ class AtomicFile:
     :meth:`write` or by :meth:`commit`. ``handle`` may be written to directly instead,
     but not both: the first :meth:`write` owns the file from then on.
 
-    Every :data:`KICK_BYTES` written, the thread asks the kernel to start writing them
-    back (:func:`imupipe.outputs.start_writeback`), so that the fsync of :meth:`commit`
-    does not find the whole file still in memory. With ``recycle``, a chunk given as a
+    The file is put on disk as it is written (:class:`imupipe.outputs.WriteBehind`),
+    so that the fsync of :meth:`commit` is short. With ``recycle``, a chunk given as a
     memoryview of a buffer is handed to ``recycle(buffer)`` once its bytes are written
     (see :class:`BufferPool`)."""
 
@@ -470,7 +469,6 @@ class AtomicFile:
     #: queue was full then waited for a free place, in turns with the thread, a third of
     #: its time in a 1M-row run (py-spy; ``Queue.put``).
     BEHIND_CHUNKS = 2
-    KICK_BYTES = outputs.WRITEBACK_BYTES
 
     def __init__(
         self,
@@ -486,6 +484,7 @@ class AtomicFile:
         path.parent.mkdir(parents=True, exist_ok=True)
         outputs.warn_leftovers(path, log)
         self.handle, self.tmp = outputs.open_temp(path)
+        self.behind = outputs.WriteBehind(self.handle)
         self.fsync_interval = fsync_interval
         self._last_sync = time.monotonic()
         self._queue: queue.Queue | None = None
@@ -508,7 +507,7 @@ class AtomicFile:
 
     def _drain(self) -> None:
         assert self._queue is not None
-        kicked = written = 0
+        written = 0
         while (data := self._queue.get()) is not None:
             if self._error is None:
                 try:
@@ -517,8 +516,7 @@ class AtomicFile:
                     if self.recycle is not None and isinstance(chunk, memoryview):
                         self.recycle(chunk.obj)
                     del chunk
-                    if written - kicked >= self.KICK_BYTES:
-                        kicked = outputs.start_writeback(self.handle, kicked, written)
+                    self.behind.wrote(written)
                     if self.fsync_interval is not None:
                         now = time.monotonic()
                         if now - self._last_sync >= self.fsync_interval:
@@ -538,19 +536,21 @@ class AtomicFile:
     def commit(self) -> None:
         try:
             self._stop()
+            self.behind.finish()
             if self._error is not None:
                 raise self._error
             self.handle.flush()
-            os.fsync(self.handle.fileno())
         except BaseException:
             self.keep()  # a failed write (a full disk): what was written stays
             raise
         self.handle.close()
-        outputs.commit(self.tmp, self.path)
+        outputs.commit(self.tmp, self.path)  # fsynced there
 
     def keep(self, what: str = "") -> Path:
         """Stop; leave what was written in the temporary file (said on the log)."""
         self._stop()
+        with contextlib.suppress(OSError):
+            self.behind.finish()
         with contextlib.suppress(OSError):
             self.handle.flush()
         with contextlib.suppress(OSError):
@@ -561,6 +561,8 @@ class AtomicFile:
 
     def discard(self) -> None:
         self._stop()
+        with contextlib.suppress(OSError):
+            self.behind.finish()
         with contextlib.suppress(OSError):
             self.handle.close()
         outputs.discard(self.tmp)

@@ -406,22 +406,27 @@ def test_a_failed_compression_by_the_caller_leaves_the_chunk_pending(tmp_path, s
         assert [m.log_time for _s, _c, m in reader.iter_messages()] == t[100:200].tolist()
 
 
-def test_the_writer_starts_the_write_back_as_it_goes(tmp_path, streams, monkeypatch):
+def test_the_writer_puts_the_file_on_disk_as_it_goes(tmp_path, streams, monkeypatch):
+    """The MCAP is fdatasynced while it is written (imupipe.outputs.WriteBehind) and
+    fsynced before the rename; the bytes are those of a writer that does not."""
     import os
 
-    if not hasattr(os, "posix_fadvise"):
-        pytest.skip(
-            "os.posix_fadvise exists only on Linux and some Unixes; elsewhere the writer has no write-back hint to give"
-        )
-    calls = []
-    real = os.posix_fadvise
-    monkeypatch.setattr(os, "posix_fadvise", lambda *a: (calls.append(a[1:3]), real(*a))[1])
-    monkeypatch.setattr(McapLogWriter, "KICK_BYTES", 20_000)
+    from imupipe import outputs
+
+    plain = write_all(tmp_path / "plain.mcap", streams, chunk_size=16 * 1024, flush_interval_s=None)
+    synced, fsynced = [], []
+    real_data, real_sync = os.fdatasync, os.fsync
+    monkeypatch.setattr(
+        os, "fdatasync", lambda fd: (synced.append(os.fstat(fd).st_size), real_data(fd))[1]
+    )
+    monkeypatch.setattr(
+        os, "fsync", lambda fd: (fsynced.append(os.fstat(fd).st_size), real_sync(fd))[1]
+    )
+    monkeypatch.setattr(outputs, "SYNC_BYTES", 20_000)
     path = write_all(tmp_path / "k.mcap", streams, chunk_size=16 * 1024, flush_interval_s=None)
-    ends = [a + n for a, n in calls]
-    assert len(calls) > 3 and calls[0][0] == 0
-    assert [a for a, _n in calls[1:]] == ends[:-1]  # one range after the other
-    assert all(n >= 20_000 for _a, n in calls) and ends[-1] <= path.stat().st_size
+    assert path.read_bytes() == plain.read_bytes()
+    assert len(synced) >= 2 and all(s >= 20_000 for s in synced)
+    assert path.stat().st_size in fsynced  # the whole file, before the rename
 
 
 def test_an_error_on_the_background_thread_reaches_the_caller(tmp_path, streams):

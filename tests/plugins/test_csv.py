@@ -357,25 +357,27 @@ def test_when_the_writer_is_behind_the_caller_formats_in_order(tmp_path):
     assert all(where[i] is not threading.main_thread() for i in range(1, last))
 
 
-def test_the_writer_starts_the_write_back_as_it_goes(tmp_path, monkeypatch):
+def test_the_writer_puts_the_file_on_disk_as_it_goes(tmp_path, monkeypatch):
+    """A long output is fdatasynced while it is written (imupipe.outputs.WriteBehind),
+    so the fsync before the rename has little left; the bytes are the same."""
     import os
 
+    from imupipe import outputs
     from imupipe.plugins.csvfile import AtomicFile
 
-    if not hasattr(os, "posix_fadvise"):
-        pytest.skip(
-            "os.posix_fadvise exists only on Linux and some Unixes; elsewhere the writer has no write-back hint to give"
-        )
-    calls = []
-    real = os.posix_fadvise
-    monkeypatch.setattr(os, "posix_fadvise", lambda *a: (calls.append(a[1:3]), real(*a))[1])
-    monkeypatch.setattr(AtomicFile, "KICK_BYTES", 100)
+    synced = []
+    real = os.fdatasync
+    monkeypatch.setattr(
+        os, "fdatasync", lambda fd: (synced.append(os.fstat(fd).st_size), real(fd))[1]
+    )
+    monkeypatch.setattr(outputs, "SYNC_BYTES", 100)
     out = AtomicFile(tmp_path / "o.csv")
     for _ in range(5):
         out.write(b"x" * 60)
     out.commit()
     assert (tmp_path / "o.csv").read_bytes() == b"x" * 300
-    assert calls == [(0, 120), (120, 120)]
+    assert out.behind.syncs == len(synced) >= 1
+    assert all(size >= 120 for size in synced)  # the first after 100 bytes or more
 
 
 def test_read_ahead_keeps_order_raises_in_place_and_stops_when_closed():
