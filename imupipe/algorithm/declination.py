@@ -169,18 +169,18 @@ def rotate_mag_about_up(mag, accel, degrees) -> np.ndarray:
     if delta.ndim:
         delta = delta.reshape(-1, 1)
     # Term by term, into as few arrays as possible, with the operations of
-    # ``v*c + (k×v)*s + k*(k·v)*(1-c)`` (np.cross's, einsum's) in the same order; an
+    # ``v*c + (k×v)*s + k*(k·v)*(1-c)`` (np.cross's, _row_dot's) in the same order; an
     # (n, 1) column is applied column by column, which numpy does much faster than
     # broadcasting it over (n, 3).
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        n2 = np.einsum("ij,ij->i", a2, a2)
+        n2 = _row_dot(a2, a2)
         root = np.sqrt(n2)
         k = np.empty_like(a2)
         for j in range(3):
             np.divide(a2[:, j], root, out=k[:, j])
         c = np.cos(delta)
         s = np.sin(delta)
-        kdv = np.einsum("ij,ij->i", k, v2)
+        kdv = _row_dot(k, v2)
         out = _cross(k, v2, np.empty_like(v2))
         out *= s
         out += v2 * c
@@ -193,6 +193,22 @@ def rotate_mag_about_up(mag, accel, degrees) -> np.ndarray:
         if len(n2) and not (n2.min() > 0.0 and np.isfinite(n2.max())):
             out[~(np.isfinite(n2) & (n2 > 0.0))] = np.nan
     return out[0] if single else out
+
+
+def _row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise ``a · b`` of ``(n, 3)`` arrays, summed in one fixed order,
+    ``(a0*b0 + a2*b2) + a1*b1``, whatever the arrays' memory layout.
+
+    Why not ``np.einsum("ij,ij->i")``, which this replaced: einsum's order depends on the
+    layout (C-contiguous rows: the order above; Fortran order or a transposed view:
+    ``(a0*b0 + a1*b1) + a2*b2``), so the same samples came out with a different last bit
+    when an upstream stage handed over another layout (30 % of rows on random data). The
+    order kept is the one einsum used on the C-contiguous arrays the stages make, so every
+    output stays as it was (tests/algorithm/test_angles_declination.py)."""
+    out = a[:, 0] * b[:, 0]
+    out += a[:, 2] * b[:, 2]
+    out += a[:, 1] * b[:, 1]
+    return out
 
 
 def _cross(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:

@@ -230,3 +230,25 @@ def test_wmm_declination():
     for bad in ((95.0, 0.0, 2020.0), (0.0, 0.0, 1999.0), (0.0, 0.0, "yesterday")):
         with pytest.raises(ValueError):
             wmm_declination(*bad)
+
+
+def test_declination_gives_the_same_bits_whatever_the_input_layout():
+    """The rotation's dot products are summed in one fixed order: C-contiguous,
+    Fortran-order and strided inputs give the same bits (np.einsum, used before, did
+    not: its order follows the layout, and perhaps the machine's SIMD width)."""
+    rng = np.random.default_rng(7)
+    mag = rng.normal(size=(5000, 3)) * 300.0
+    acc = rng.normal(size=(5000, 3))
+    want = rotate_mag_about_up(mag, acc, -7.6939)
+    layouts = {
+        "fortran": (np.asfortranarray(mag), np.asfortranarray(acc)),
+        "strided": (np.repeat(mag, 2, axis=0)[::2], np.repeat(acc, 2, axis=0)[::2]),
+        "transposed view": (mag.T.copy().T, acc.T.copy().T),
+    }
+    for name, (m, a) in layouts.items():
+        assert np.array_equal(rotate_mag_about_up(m, a, -7.6939), want), name
+
+    from imupipe.algorithm.declination import _row_dot
+
+    p = acc * mag
+    assert np.array_equal(_row_dot(acc, mag), (p[:, 0] + p[:, 2]) + p[:, 1])
