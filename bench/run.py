@@ -282,7 +282,7 @@ def w_jit_cold() -> dict:
     return {"samples": 0, "seconds": t2 - t0, "import_s": t1 - t0, "compile_s": t2 - t1}
 
 
-def w_floor(src: str, ref: str, out: str, lib: str) -> dict:
+def w_floor(src: str, ref: str, out: str, lib: str, keep: bool = False) -> dict:
     """The I/O floor (issue #17): ``lib`` (polars or pyarrow) reads the graph's input CSV
     and writes a CSV of the graph's output columns and values (``ref``, imupipe's own
     output, loaded before the clock starts). Import and loading are not timed."""
@@ -302,7 +302,8 @@ def w_floor(src: str, ref: str, out: str, lib: str) -> dict:
         pcsv.write_csv(frame, out)
     seconds = time.perf_counter() - t0
     size = Path(out).stat().st_size
-    Path(out).unlink()
+    if not keep:
+        Path(out).unlink()
     return {"samples": n, "seconds": seconds, "bytes": size}
 
 
@@ -515,6 +516,39 @@ def floor_lib() -> list[str]:
     return [m for m in ("polars", "pyarrow") if importlib.util.find_spec(m) is not None]
 
 
+def fresh(path: Path) -> Path:
+    """Remove an output of an earlier run before a timed run writes it again (untimed),
+    then let the file system settle (``os.sync``): every timed writer, imupipe, the
+    baseline and the I/O floor, writes a new file. Replacing a file that is on disk
+    costs more than writing a new one (its blocks are freed; on this machine's
+    ``discard`` mount 0.13-0.2 s for 300 MB, whoever replaces it): :func:`replace_runs`
+    measures that apart."""
+    path.unlink(missing_ok=True)
+    os.sync()
+    return path
+
+
+def replace_runs(b: Bench, n: int, cmd: list[str], dst: Path, src: Path, lib: str,
+                 notes: list[str]) -> None:  # fmt: skip
+    """The timed rows write new files (:func:`fresh`); a re-run replaces the output it
+    made before. One run of each, imupipe and the floor, over its earlier output, says
+    what that adds (a note; the file system's cost, paid by whoever replaces a file)."""
+    floor_out = dst.with_suffix(f".{lib}.csv")
+    for path, run, name in (
+        (dst, lambda: b.whole(cmd, n), "imupipe run"),
+        (floor_out, lambda: b.run("floor", src=str(src), ref=str(dst), lib=lib,
+                                  out=str(floor_out), keep=True), f"the I/O floor ({lib})"),
+    ):  # fmt: skip
+        if name != "imupipe run":  # the floor's earlier output
+            fresh(path)
+            b.run("floor", src=str(src), ref=str(dst), lib=lib, out=str(path), keep=True)
+        os.sync()
+        r = run()
+        if r:
+            notes.append(f"{name} at {n:,} samples over its earlier output: {r['seconds']:.2f} s")
+    floor_out.unlink(missing_ok=True)
+
+
 def whole_process_runs(b: Bench, n: int, graph: str, dst: Path, src: Path, repeat: int,
                        results: dict, notes: list[str], floor: bool = True) -> None:  # fmt: skip
     """Issue #17: ``imupipe run -q GRAPH`` as a whole process (best of ``repeat``), the
@@ -528,10 +562,12 @@ def whole_process_runs(b: Bench, n: int, graph: str, dst: Path, src: Path, repea
     libs = floor_lib() if floor else []
     runs: dict[str, list] = {"whole": [], **{lib: [] for lib in libs}}
     for _ in range(repeat):
+        fresh(dst)
         runs["whole"].append(b.whole(cmd, n))
         for lib in libs:
+            floor_out = fresh(dst.with_suffix(f".{lib}.csv"))
             runs[lib].append(b.run("floor", src=str(src), ref=str(dst), lib=lib,
-                                   out=str(dst.with_suffix(f".{lib}.csv"))))  # fmt: skip
+                                   out=str(floor_out)))  # fmt: skip
     results[f"whole_csv_{n}"] = fastest(runs["whole"])
     floors = {lib: fastest(runs[lib]) for lib in libs}
     floors = {lib: r for lib, r in floors.items() if r}
@@ -542,6 +578,7 @@ def whole_process_runs(b: Bench, n: int, graph: str, dst: Path, src: Path, repea
             mb_in, mb_out = src.stat().st_size / 1e6, r["bytes"] / 1e6
             notes.append(f"I/O floor at {n:,} samples, {other}: {r['seconds']:.2f} s "
                          f"(reads {mb_in:.0f} MB, writes {mb_out:.0f} MB)")  # fmt: skip
+        replace_runs(b, n, cmd, dst, src, lib, notes)
     digest = hashlib.sha1(dst.read_bytes()).hexdigest()
     stamp = dst.with_name(dst.name + ".sha1")
     if stamp.exists():
@@ -655,16 +692,21 @@ def main(argv: list[str] | None = None) -> int:
         repeat = 3 if n <= 1_000_000 else 1
         runs: dict[str, list[dict]] = {"csv": [], "old": [], "base": [], "one": []}
         for _ in range(repeat):
-            # interleaved with the baseline, so that both see the same machine
+            # interleaved with the baseline, so that both see the same machine; every
+            # run writes a new output, as the I/O floor does (see replace_runs)
+            fresh(dst)
             runs["csv"].append(b.run("graph", graph=graph))
             if n == min(sizes) and hasattr(os, "sched_setaffinity"):
+                fresh(dst)
                 runs["one"].append(b.run("graph", graph=graph, one_core=True))
             if args.compare_to:
                 old = {"PYTHONPATH": str(args.compare_to.resolve())}
+                fresh(dst)
                 runs["old"].append(b.run("graph", env=old, graph=graph))
             if n == min(sizes):
+                base_out = fresh(out / "baseline.out.csv")
                 runs["base"].append(b.run("baseline", csv=str(src_base), n=sub_base,
-                                          out=str(out / "baseline.out.csv")))  # fmt: skip
+                                          out=str(base_out)))  # fmt: skip
         results[f"csv_{n}"] = fastest(runs["csv"])
         if runs["one"]:
             results[f"one_core_{n}"] = fastest(runs["one"])
