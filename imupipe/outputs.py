@@ -185,6 +185,7 @@ class WriteBehind:
 
     def _run(self) -> None:
         fd = self.handle.fileno()
+        sync = getattr(os, "fdatasync", os.fsync)  # macOS and Windows have no fdatasync
         while True:
             with self._cond:
                 while not self._busy and not self._stopping:
@@ -192,7 +193,7 @@ class WriteBehind:
                 if not self._busy:
                     return
             try:
-                os.fdatasync(fd)
+                sync(fd)
                 self.syncs += 1
             except OSError as exc:
                 self._error = self._error or exc
@@ -218,7 +219,9 @@ def fsync_contents(tmp: Path) -> None:
     the final name after a power loss."""
     files = [tmp] if not tmp.is_dir() else sorted(p for p in tmp.rglob("*") if p.is_file())
     for f in files:
-        fd = os.open(f, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        # Windows flushes a file only through a handle that may write to it
+        mode = os.O_RDWR if os.name == "nt" else os.O_RDONLY
+        fd = os.open(f, mode | getattr(os, "O_NOFOLLOW", 0))
         try:
             os.fsync(fd)
         finally:
