@@ -579,6 +579,15 @@ def whole_process_runs(b: Bench, n: int, graph: str, dst: Path, src: Path, repea
             notes.append(f"I/O floor at {n:,} samples, {other}: {r['seconds']:.2f} s "
                          f"(reads {mb_in:.0f} MB, writes {mb_out:.0f} MB)")  # fmt: skip
         replace_runs(b, n, cmd, dst, src, lib, notes)
+        # The floor's figure leaves out its start-up; imupipe's whole process has its own.
+        start = b.process_time([sys.executable, "-c", f"import {lib}"], repeat=5)
+        whole, fl = results[f"whole_csv_{n}"], results[f"floor_{n}"]
+        if whole and math.isfinite(start):
+            total = fl["seconds"] + start
+            ratio = whole["seconds"] / total
+            notes.append(f"I/O floor at {n:,} samples with its own start-up (a Python process "
+                         f"importing {lib}: {start:.2f} s, best of 5): {total:.2f} s; the "
+                         f"`imupipe run` whole process is {ratio:.2f}x that")  # fmt: skip
     digest = hashlib.sha1(dst.read_bytes()).hexdigest()
     stamp = dst.with_name(dst.name + ".sha1")
     if stamp.exists():

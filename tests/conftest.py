@@ -78,6 +78,10 @@ def run_cli_in_process(
         # second's compilation into minutes.
         stack.callback(setattr, root, "handlers", list(root.handlers))
         stack.callback(root.setLevel, root.level)
+        # A library imported during the command may have given its own logger a handler
+        # on that stream (distributed does, at import): point such handlers at the real
+        # stderr, or its background threads' later lines fail there ("Logging error").
+        stack.callback(_repoint_closed_stream_handlers)
         if cwd is not None:
             os.chdir(cwd)
             stack.callback(os.chdir, old)
@@ -89,6 +93,15 @@ def run_cli_in_process(
             traceback.format_exception(type(exc), exc, exc.__traceback__)
         )
     return CliResult(result.exit_code, result.stdout, stderr, result.stdout_bytes)
+
+
+def _repoint_closed_stream_handlers() -> None:
+    loggers = [logging.getLogger(), *logging.Logger.manager.loggerDict.values()]
+    for logger in loggers:
+        for handler in getattr(logger, "handlers", ()):
+            stream = getattr(handler, "stream", None)
+            if isinstance(handler, logging.StreamHandler) and getattr(stream, "closed", False):
+                handler.stream = sys.__stderr__  # not setStream: it flushes the closed one
 
 
 @pytest.fixture
