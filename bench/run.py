@@ -400,15 +400,16 @@ class Bench:
             print(f"  . {name} {kwargs}: {result}", file=sys.stderr)
         return result
 
-    def whole(self, cmd: list[str], samples: int = 0, rss: bool = True) -> dict | None:
+    def whole(self, cmd: list[str], samples: int = 0, rss: bool = True,
+              env: dict | None = None) -> dict | None:  # fmt: skip
         """``cmd`` as a whole process, as a user runs it: wall time from spawn to exit
         (start-up included), the child's own CPU time (``wait4``) and, with ``rss``, its
         peak RSS: ``VmHWM`` of /proc/PID/status, read every 10 ms until it exits
         (``wait4``'s ``ru_maxrss`` would count this big parent's memory, which the child
         shares between fork and exec)."""
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, cwd=REPO, env=self.env, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE)  # fmt: skip
+        proc = subprocess.Popen(cmd, cwd=REPO, env={**self.env, **(env or {})},
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
         peak_kb = 0
         status_file = Path(f"/proc/{proc.pid}/status")
         while True:
@@ -550,18 +551,23 @@ def replace_runs(b: Bench, n: int, cmd: list[str], dst: Path, src: Path, lib: st
 
 
 def whole_process_runs(b: Bench, n: int, graph: str, dst: Path, src: Path, repeat: int,
-                       results: dict, notes: list[str], floor: bool = True) -> None:  # fmt: skip
+                       results: dict, notes: list[str], floor: bool = True,
+                       compare_to: Path | None = None) -> None:  # fmt: skip
     """Issue #17: ``imupipe run -q GRAPH`` as a whole process (best of ``repeat``), the
     I/O floor (polars or pyarrow reading ``src`` and writing ``dst``'s columns, the faster
     of the two, best of ``repeat``), interleaved; and ``dst``'s bytes against the last
     bench run's (its SHA-1 is kept in --out): the output must not change. ``floor``: the
-    floor's libraries hold the whole output in memory, so it is left out past 1M."""
+    floor's libraries hold the whole output in memory, so it is left out past 1M.
+    ``compare_to``: the same whole process with that imupipe tree, interleaved too."""
     import hashlib
 
     cmd = [*imupipe_command(), "run", "-q", graph]
     libs = floor_lib() if floor else []
-    runs: dict[str, list] = {"whole": [], **{lib: [] for lib in libs}}
+    runs: dict[str, list] = {"whole": [], "old": [], **{lib: [] for lib in libs}}
     for _ in range(repeat):
+        if compare_to is not None:
+            fresh(dst)
+            runs["old"].append(b.whole(cmd, n, env={"PYTHONPATH": str(compare_to.resolve())}))
         fresh(dst)
         runs["whole"].append(b.whole(cmd, n))
         for lib in libs:
@@ -569,6 +575,8 @@ def whole_process_runs(b: Bench, n: int, graph: str, dst: Path, src: Path, repea
             runs[lib].append(b.run("floor", src=str(src), ref=str(dst), lib=lib,
                                    out=str(floor_out)))  # fmt: skip
     results[f"whole_csv_{n}"] = fastest(runs["whole"])
+    if compare_to is not None:
+        results[f"old_whole_csv_{n}"] = fastest(runs["old"])
     floors = {lib: fastest(runs[lib]) for lib in libs}
     floors = {lib: r for lib, r in floors.items() if r}
     if floors:
@@ -723,7 +731,7 @@ def main(argv: list[str] | None = None) -> int:
             results[f"old_csv_{n}"] = fastest(runs["old"])
         results["baseline"] = fastest([results["baseline"], *runs["base"]])
         whole_process_runs(b, n, graph, dst, raw[n], repeat, results, notes,
-                           floor=n <= 1_000_000)  # fmt: skip
+                           floor=n <= 1_000_000, compare_to=args.compare_to)  # fmt: skip
         dst.unlink(missing_ok=True)
         if mcap:
             src = out / f"raw-{n}.mcap"
@@ -789,6 +797,12 @@ def main(argv: list[str] | None = None) -> int:
         if r and fl:
             ratio += f"; {r['seconds'] / fl['seconds']:.2f}x the I/O floor"
         add("  same, `imupipe run` whole process", r, ratio)
+        old = results.get(f"old_whole_csv_{n}")
+        if old:
+            ratio = f"{fmt_ratio(rate(old), base)} per-sample Python"
+            if fl:
+                ratio += f"; {old['seconds'] / fl['seconds']:.2f}x the I/O floor"
+            add(f"  same, whole process, {args.compare_to.name}", old, ratio)
         r = results.get(f"csv_{n}")
         if r and fl:
             add("  same, in-process", r, f"{r['seconds'] / fl['seconds']:.2f}x the I/O floor")
