@@ -6,11 +6,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
 from imupipe import __version__
+from tests.waiting import wait_until
 
 RAW_HEADER = "t_ns,accel_x [lsb],accel_y [lsb],accel_z [lsb]\n"
 
@@ -90,15 +90,6 @@ def test_runtime_failure_exits_1_with_one_clear_line(cli, tmp_path):
     assert r.returncode == 1 and "Traceback" in r.stderr
 
 
-def _wait_until(cond, timeout=60.0, what="the condition"):
-    """Poll ``cond`` (never a fixed sleep as synchronisation); fail after ``timeout``."""
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)
-
-
 def _part_lines(folder, n):
     def check():
         return any(p.read_bytes().count(b"\n") >= n for p in folder.glob(".out.csv.*.part"))
@@ -119,7 +110,7 @@ def test_ctrl_c_exits_130_after_flushing_sinks(tmp_path, sig):
         cwd=tmp_path, stderr=subprocess.PIPE, text=True,
     )
     try:
-        _wait_until(_part_lines(tmp_path, 12), what="12 lines in the .part file")
+        wait_until(_part_lines(tmp_path, 12), "12 lines in the .part file", 60.0)
     finally:
         os.kill(proc.pid, sig)
     _, stderr = proc.communicate(timeout=60)

@@ -12,7 +12,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import fsspec
@@ -23,6 +22,7 @@ from fsspec.implementations.memory import MemoryFileSystem
 from imupipe.fleet.manifest import NAME, comparable
 from tests.cli.test_each import GRAPH, RAW
 from tests.conftest import REPO
+from tests.waiting import wait_until
 
 distributed = pytest.importorskip(
     "distributed", reason="the dask extra (in the test extra) is not installed"
@@ -151,11 +151,12 @@ def test_sigint_then_skip_existing_ends_like_an_uninterrupted_run(fleet, cluster
         [sys.executable, "-m", "imupipe", *args],
         cwd=REPO, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
     )  # fmt: skip
-    deadline = time.monotonic() + 120
-    while _lines(out / NAME) < N // 2:  # the condition: half the inputs recorded
+
+    def half_recorded() -> bool:
         assert proc.poll() is None, proc.stderr.read()
-        assert time.monotonic() < deadline, "the run recorded no half of its inputs in 120 s"
-        time.sleep(0.005)
+        return _lines(out / NAME) >= N // 2
+
+    wait_until(half_recorded, "the run to record half of its inputs")
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr

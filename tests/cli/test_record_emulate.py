@@ -13,7 +13,6 @@ import select
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +23,7 @@ from imupipe.serial import Faults, PtyEmulator
 from imupipe.serial.frames import encode_raw_records, fletcher8
 from tests.conftest import DATA, CliResult, run_cli_in_process
 from tests.serial.records import attitude_records, raw_records
+from tests.waiting import wait_until
 
 RAW_FIELDS = ("accel", "temp", "gyro", "mag", "mag_ref")
 TIMEOUT = 60  # generous: the machine is shared
@@ -93,28 +93,20 @@ def assert_raw_rows(path: Path, rec: dict, idx) -> dict:
     return got
 
 
-def wait_until(cond, timeout: float = TIMEOUT, what: str = "condition") -> None:
-    t_end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > t_end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)
-
-
 def wait_sent_and_read(emu: PtyEmulator, k: int) -> None:
     """Until the first ``k`` records were written and the reader has read every byte.
 
     Bytes the reader has read are parsed before it looks at the stop flag the signal
     sets, so nothing needs time to "settle" after this. The empty input queue must hold
     for a few polls: the pty moves written bytes to it from a kernel work queue."""
-    wait_until(lambda: emu.truth.written[:k].all(), what=f"{k} records written")
+    wait_until(lambda: emu.truth.written[:k].all(), f"{k} records written", TIMEOUT)
     quiet = [0]
 
     def drained() -> bool:
         quiet[0] = quiet[0] + 1 if emu._inq() == 0 else 0
         return quiet[0] >= 3
 
-    wait_until(drained, what="the reader to read everything")
+    wait_until(drained, "the reader to read everything", TIMEOUT)
 
 
 def interrupt_when_read(proc: subprocess.Popen, *sent: tuple[PtyEmulator, int]) -> str:

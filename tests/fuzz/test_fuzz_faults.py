@@ -11,7 +11,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,18 +21,11 @@ from imupipe.cli.app import app
 from imupipe.serial import PtyEmulator
 from tests.fuzz.conftest import rng, seeds
 from tests.serial.records import raw_records
+from tests.waiting import wait_until
 
 runner = CliRunner()
 TIMEOUT = 120  # generous: the machine may be shared
 RAW = ("accel", "temp", "gyro", "mag", "mag_ref")
-
-
-def wait_until(cond, what: str, timeout: float = TIMEOUT) -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)  # polling interval, not synchronisation
 
 
 def popen(*args: str, cwd: Path, **kw) -> subprocess.Popen:

@@ -28,6 +28,7 @@ from tests.formats.test_transforms import (
     csv_dcm,
     expected_xyzw,
 )
+from tests.waiting import wait_until
 
 RAW_CSV = DATA / "vectors" / "synth-a.raw.csv"
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -82,11 +83,12 @@ class LiveRun:
     def __enter__(self) -> LiveRun:
         self.emu.start()
         self.thread.start()
-        t_end = time.monotonic() + TIMEOUT
-        while self.fox.port is None:  # the server is up once the sink is open
+
+        def server_up() -> bool:  # the server is up once the sink is open
             assert self.thread.is_alive() or self.fox.port, f"the run ended: {self.error}"
-            assert time.monotonic() < t_end, "the foxglove server did not start"
-            time.sleep(0.01)
+            return self.fox.port is not None
+
+        wait_until(server_up, "the foxglove server to start", TIMEOUT)
         return self
 
     def __exit__(self, *exc) -> None:
