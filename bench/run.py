@@ -447,6 +447,14 @@ class Bench:
         return best
 
 
+def whole_ratio(r: dict | None, base: float | None, floor: dict | None) -> str:
+    """A whole-process row's ratios: to the per-sample baseline, and to the I/O floor."""
+    ratio = f"{fmt_ratio(rate(r), base)} per-sample Python"
+    if r and floor:
+        ratio += f"; {r['seconds'] / floor['seconds']:.2f}x the I/O floor"
+    return ratio
+
+
 def fastest(runs: list[dict | None]) -> dict | None:
     ok = [r for r in runs if r]
     return min(ok, key=lambda r: r["seconds"]) if ok else None
@@ -534,19 +542,21 @@ def replace_runs(b: Bench, n: int, cmd: list[str], dst: Path, src: Path, lib: st
     """The timed rows write new files (:func:`fresh`); a re-run replaces the output it
     made before. One run of each, imupipe and the floor, over its earlier output, says
     what that adds (a note; the file system's cost, paid by whoever replaces a file)."""
-    floor_out = dst.with_suffix(f".{lib}.csv")
-    for path, run, name in (
-        (dst, lambda: b.whole(cmd, n), "imupipe run"),
-        (floor_out, lambda: b.run("floor", src=str(src), ref=str(dst), lib=lib,
-                                  out=str(floor_out), keep=True), f"the I/O floor ({lib})"),
-    ):  # fmt: skip
-        if name != "imupipe run":  # the floor's earlier output
-            fresh(path)
-            b.run("floor", src=str(src), ref=str(dst), lib=lib, out=str(path), keep=True)
-        os.sync()
-        r = run()
+
+    def note(name: str, r: dict | None) -> None:
         if r:
             notes.append(f"{name} at {n:,} samples over its earlier output: {r['seconds']:.2f} s")
+
+    os.sync()  # dst: the last timed run's output
+    note("imupipe run", b.whole(cmd, n))
+    floor_out = fresh(dst.with_suffix(f".{lib}.csv"))
+
+    def floor() -> dict | None:
+        return b.run("floor", src=str(src), ref=str(dst), lib=lib, out=str(floor_out), keep=True)
+
+    floor()  # its earlier output
+    os.sync()
+    note(f"the I/O floor ({lib})", floor())
     floor_out.unlink(missing_ok=True)
 
 
@@ -791,18 +801,12 @@ def main(argv: list[str] | None = None) -> int:
         r = results.get(f"csv_{n}")
         add("thesis graph CSV -> CSV", r, f"{fmt_ratio(rate(r), base)} per-sample Python")
     for n in sizes:
-        r = results.get(f"whole_csv_{n}")
         fl = results.get(f"floor_{n}")
-        ratio = f"{fmt_ratio(rate(r), base)} per-sample Python"
-        if r and fl:
-            ratio += f"; {r['seconds'] / fl['seconds']:.2f}x the I/O floor"
-        add("  same, `imupipe run` whole process", r, ratio)
+        r = results.get(f"whole_csv_{n}")
+        add("  same, `imupipe run` whole process", r, whole_ratio(r, base, fl))
         old = results.get(f"old_whole_csv_{n}")
         if old:
-            ratio = f"{fmt_ratio(rate(old), base)} per-sample Python"
-            if fl:
-                ratio += f"; {old['seconds'] / fl['seconds']:.2f}x the I/O floor"
-            add(f"  same, whole process, {args.compare_to.name}", old, ratio)
+            add(f"  same, whole process, {args.compare_to.name}", old, whole_ratio(old, base, fl))
         r = results.get(f"csv_{n}")
         if r and fl:
             add("  same, in-process", r, f"{r['seconds'] / fl['seconds']:.2f}x the I/O floor")
